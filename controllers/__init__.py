@@ -1,0 +1,1 @@
+"""Decisions: MPC, observers and baseline controllers (built on `toolbox`)."""

@@ -1,0 +1,1 @@
+"""Experiments: scenarios, reproductions, benchmarks, sweeps and the command line."""

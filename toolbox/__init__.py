@@ -1,0 +1,1 @@
+"""Physics of the drill string: parameters, CasADi models, simulation, metrics, export."""

@@ -1,0 +1,330 @@
+"""Simulation of a :class:`~toolbox.model.SymbolicModel` with CasADi integrators.
+
+The integrator is built once per (model, solver, output step, chunk length)
+and reused: the model is autonomous (the top-drive speed enters as an input,
+the twist as a state), so every chunk of the output grid is the same problem
+shifted in time.  Chunking also localises a failure: an
+:class:`IntegrationError` reports the time and state at the start of the
+chunk that failed.
+
+Inputs are piecewise constant over each output interval (zero-order hold), the
+contract a sampled controller needs.
+"""
+
+from __future__ import annotations
+
+import json
+import time as _time
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Callable
+
+import casadi as ca
+import numpy as np
+
+from .model import SymbolicModel
+from .parameters import PlantParameters
+
+__all__ = ["IntegrationError", "SimulationResult", "Simulator", "simulate"]
+
+SOLVERS = ("cvodes", "idas")
+
+
+class IntegrationError(RuntimeError):
+    """The integrator failed; ``time`` and ``state`` say where."""
+
+    def __init__(self, message: str, time: float, state: np.ndarray, state_names: tuple[str, ...]):
+        detail = ", ".join(f"{n}={v:.6g}" for n, v in zip(state_names, state))
+        super().__init__(f"{message} (integration failed in the interval starting at t = {time:.6g} s; "
+                         f"state there: {detail})")
+        self.time = time
+        self.state = state
+
+
+@dataclass(frozen=True)
+class SimulationResult:
+    """Trajectory on a uniform output grid.
+
+    Attributes
+    ----------
+    time : ndarray, shape (n,)
+        Output times [s].
+    states : ndarray, shape (n, nx)
+    outputs : ndarray, shape (n, ny)
+        Model outputs evaluated at the output times.
+    inputs : ndarray, shape (n, nu)
+        Input applied on the interval that *ends* at each time (row 0 repeats row 1).
+    state_names, output_names, input_names, *_units : tuple of str
+    parameters : dict
+        Flat parameter name -> value used in the run.
+    model : dict
+        Model name and structural configuration.
+    stats : dict
+        Solver name, tolerances, wall time [s] and solver counters.
+    """
+
+    time: np.ndarray
+    states: np.ndarray
+    outputs: np.ndarray
+    inputs: np.ndarray
+    state_names: tuple[str, ...]
+    state_units: tuple[str, ...]
+    output_names: tuple[str, ...]
+    output_units: tuple[str, ...]
+    input_names: tuple[str, ...]
+    input_units: tuple[str, ...]
+    parameters: dict = field(default_factory=dict)
+    model: dict = field(default_factory=dict)
+    stats: dict = field(default_factory=dict)
+
+    def __getitem__(self, name: str) -> np.ndarray:
+        """A signal by name: output first, then state, then input; shape (n,)."""
+        if name in self.output_names:
+            return self.outputs[:, self.output_names.index(name)]
+        if name in self.state_names:
+            return self.states[:, self.state_names.index(name)]
+        if name in self.input_names:
+            return self.inputs[:, self.input_names.index(name)]
+        known = sorted(set(self.output_names) | set(self.state_names) | set(self.input_names))
+        raise KeyError(f"unknown signal '{name}' (known: {', '.join(known)})")
+
+    def has(self, name: str) -> bool:
+        return name in self.output_names or name in self.state_names or name in self.input_names
+
+    def window(self, t_start: float, t_end: float | None = None) -> "SimulationResult":
+        """The part of the trajectory with ``t_start <= t <= t_end``."""
+        t_end = self.time[-1] if t_end is None else t_end
+        mask = (self.time >= t_start - 1e-12) & (self.time <= t_end + 1e-12)
+        if mask.sum() < 2:
+            raise ValueError(f"window [{t_start}, {t_end}] s holds fewer than 2 samples of the run "
+                             f"[{self.time[0]}, {self.time[-1]}] s")
+        return SimulationResult(self.time[mask], self.states[mask], self.outputs[mask], self.inputs[mask],
+                                self.state_names, self.state_units, self.output_names, self.output_units,
+                                self.input_names, self.input_units, dict(self.parameters), dict(self.model),
+                                dict(self.stats))
+
+    @property
+    def dt(self) -> float:
+        return float(self.time[1] - self.time[0])
+
+    # -- persistence: npz for arrays, JSON for metadata (no pickle) ------------------------------
+    def save(self, path: str | Path) -> Path:
+        """Write ``path`` (.npz arrays) and ``path`` with suffix .json (metadata). Returns the npz path."""
+        path = Path(path)
+        if path.suffix != ".npz":
+            path = path.with_suffix(".npz")
+        path.parent.mkdir(parents=True, exist_ok=True)
+        np.savez_compressed(path, time=self.time, states=self.states, outputs=self.outputs, inputs=self.inputs)
+        meta = {
+            "format": "stickslip.SimulationResult/1",
+            "state_names": list(self.state_names), "state_units": list(self.state_units),
+            "output_names": list(self.output_names), "output_units": list(self.output_units),
+            "input_names": list(self.input_names), "input_units": list(self.input_units),
+            "parameters": self.parameters, "model": self.model, "stats": _jsonable(self.stats),
+        }
+        path.with_suffix(".json").write_text(json.dumps(meta, indent=2, sort_keys=True))
+        return path
+
+    @classmethod
+    def load(cls, path: str | Path) -> "SimulationResult":
+        """Read a result written by :meth:`save`."""
+        path = Path(path)
+        if path.suffix != ".npz":
+            path = path.with_suffix(".npz")
+        meta = json.loads(path.with_suffix(".json").read_text())
+        if meta.get("format") != "stickslip.SimulationResult/1":
+            raise ValueError(f"{path.with_suffix('.json')}: not a stickslip simulation result")
+        with np.load(path, allow_pickle=False) as data:
+            arrays = {k: data[k] for k in ("time", "states", "outputs", "inputs")}
+        return cls(arrays["time"], arrays["states"], arrays["outputs"], arrays["inputs"],
+                   tuple(meta["state_names"]), tuple(meta["state_units"]), tuple(meta["output_names"]),
+                   tuple(meta["output_units"]), tuple(meta["input_names"]), tuple(meta["input_units"]),
+                   meta["parameters"], meta["model"], meta["stats"])
+
+
+def _jsonable(obj):
+    if isinstance(obj, dict):
+        return {str(k): _jsonable(v) for k, v in obj.items()}
+    if isinstance(obj, (list, tuple)):
+        return [_jsonable(v) for v in obj]
+    if isinstance(obj, (np.floating, float)):
+        return float(obj) if np.isfinite(obj) else None
+    if isinstance(obj, (np.integer, int, bool, str)) or obj is None:
+        return obj if not isinstance(obj, np.integer) else int(obj)
+    return str(obj)
+
+
+class Simulator:
+    """Integrates a symbolic model on a uniform output grid.
+
+    Parameters
+    ----------
+    model : SymbolicModel
+    dt : float
+        Output step [s]; inputs are held constant over each step.
+    solver : {"cvodes", "idas"}
+        SUNDIALS BDF integrators (the coupled model is stiff; see README, "Simulation").
+    rtol, atol : float
+        Integrator tolerances.  ``atol`` applies to all states (twist in rad,
+        speeds in rad/s and m/s, positions in m): 1e-10 resolves positions of
+        the 22.5 mm clearance to better than 1e-8 relative.
+    chunk : float
+        Length [s] of one integrator call; the error report resolves to a chunk.
+    max_steps : int
+        SUNDIALS step limit per chunk.
+    """
+
+    def __init__(self, model: SymbolicModel, dt: float = 1e-3, solver: str = "cvodes", rtol: float = 1e-7,
+                 atol: float = 1e-10, chunk: float = 1.0, max_steps: int = 1_000_000):
+        if solver not in SOLVERS:
+            raise ValueError(f"solver = {solver!r}: must be one of {', '.join(SOLVERS)}")
+        if not (np.isfinite(dt) and dt > 0):
+            raise ValueError(f"dt = {dt!r} s: must be finite and > 0")
+        if not (rtol > 0 and atol > 0):
+            raise ValueError(f"rtol = {rtol}, atol = {atol}: must be > 0")
+        steps = max(1, int(round(chunk / dt)))
+        self.model, self.dt, self.solver, self.rtol, self.atol = model, float(dt), solver, rtol, atol
+        self.steps_per_chunk = steps
+        dae = {"x": model.x, "u": model.u, "p": model.p, "ode": model.rhs}
+        grid = self.dt * np.arange(1, steps + 1)
+        opts = {"reltol": rtol, "abstol": atol, "max_num_steps": max_steps}
+        self._integrator = ca.integrator("plant", solver, dae, 0.0, grid, opts)
+        self._one_step = ca.integrator("plant_step", solver, dae, 0.0, self.dt, opts)
+        # Outputs of a whole chunk at once.
+        self._outputs = model.output_function().map(steps + 1)
+
+    def make_step(self, x: np.ndarray, u: np.ndarray, p: np.ndarray) -> np.ndarray:
+        """Advance one output step ``dt`` from state ``x`` with input ``u`` held; returns the new state."""
+        try:
+            res = self._one_step(x0=x, u=u, p=p)
+        except RuntimeError as err:
+            raise IntegrationError(str(err).splitlines()[0], 0.0, np.asarray(x, float),
+                                   self.model.state_names) from err
+        return np.asarray(res["xf"]).ravel()
+
+    def run(self, params: PlantParameters | np.ndarray, duration: float,
+            x0: np.ndarray | None = None,
+            input_signal: Callable[[np.ndarray], np.ndarray] | np.ndarray | float | None = None,
+            metadata: dict | None = None) -> SimulationResult:
+        """Simulate ``duration`` seconds.
+
+        Parameters
+        ----------
+        params : PlantParameters or ndarray
+            Parameters (or the numeric parameter vector in the model's order).
+        duration : float
+            Simulated time [s]; rounded to a whole number of output steps.
+        x0 : ndarray, shape (nx,), optional
+            Initial state; default the rest state (paper's start-up).
+        input_signal : callable, ndarray or float, optional
+            Top-drive speed [rad/s]: a callable ``u(t) -> (nu,)`` evaluated at the start of
+            each step, an array of shape (n_steps, nu), or a constant.  Default:
+            ``params.surface_speed``.
+        """
+        model = self.model
+        if isinstance(params, PlantParameters):
+            pvec = model.parameter_vector(params)
+            param_dict = params.as_dict()
+        else:
+            pvec = np.asarray(params, float).ravel()
+            param_dict = dict(zip(model.parameter_names, pvec.tolist()))
+        if not (np.isfinite(duration) and duration > 0):
+            raise ValueError(f"duration = {duration!r} s: must be finite and > 0")
+        n_steps = int(round(duration / self.dt))
+        if n_steps < 1:
+            raise ValueError(f"duration = {duration} s is shorter than one output step dt = {self.dt} s")
+        t = self.dt * np.arange(n_steps + 1)
+        U = self._input_matrix(input_signal, t, param_dict, n_steps)
+        x = model.rest_state() if x0 is None else np.asarray(x0, float).ravel()
+        if x.shape != (model.nx,):
+            raise ValueError(f"x0 has shape {x.shape}; the model has {model.nx} states {model.state_names}")
+        if not np.all(np.isfinite(x)):
+            raise ValueError("x0 must be finite")
+
+        X = np.empty((n_steps + 1, model.nx))
+        X[0] = x
+        counters: dict[str, float] = {}
+        start = _time.perf_counter()
+        k = 0
+        while k < n_steps:
+            m = min(self.steps_per_chunk, n_steps - k)
+            u_chunk = np.zeros((model.nu, self.steps_per_chunk))
+            u_chunk[:, :m] = U[k:k + m].T
+            if m < self.steps_per_chunk:
+                u_chunk[:, m:] = U[k + m - 1][:, None]
+            try:
+                res = self._integrator(x0=X[k], u=u_chunk, p=pvec) if m == self.steps_per_chunk else \
+                    self._partial(m)(x0=X[k], u=u_chunk[:, :m], p=pvec)
+            except RuntimeError as err:
+                raise IntegrationError(_first_line(err), float(t[k]), X[k], model.state_names) from err
+            xf = np.asarray(res["xf"]).T[:m]
+            if not np.all(np.isfinite(xf)):
+                bad = int(np.argmax(~np.all(np.isfinite(xf), axis=1)))
+                raise IntegrationError("non-finite state", float(t[k + bad]), X[k + bad], model.state_names)
+            X[k + 1:k + 1 + m] = xf
+            stats = (self._integrator if m == self.steps_per_chunk else self._partial(m)).stats()
+            for key in ("nsteps", "nfevals", "nlinsetups", "netfails", "nniters", "nncfails"):
+                if key in stats:
+                    counters[key] = counters.get(key, 0) + stats[key]
+            k += m
+        wall = _time.perf_counter() - start
+
+        U_full = np.vstack([U[:1], U])
+        Y = self._evaluate_outputs(X, U_full, pvec)
+        meta_stats = {"solver": self.solver, "rtol": self.rtol, "atol": self.atol, "dt": self.dt,
+                      "wall_time_s": wall, **{k: int(v) for k, v in counters.items()}}
+        model_meta = {"name": model.name, "coupling": model.config.coupling, **(metadata or {})}
+        return SimulationResult(t, X, Y, U_full, model.state_names, model.state_units, model.output_names,
+                                model.output_units, model.input_names, model.input_units, param_dict,
+                                model_meta, meta_stats)
+
+    def _partial(self, m: int) -> ca.Function:
+        key = ("partial", m)
+        cache = self.__dict__.setdefault("_partials", {})
+        if key not in cache:
+            dae = {"x": self.model.x, "u": self.model.u, "p": self.model.p, "ode": self.model.rhs}
+            grid = self.dt * np.arange(1, m + 1)
+            cache[key] = ca.integrator("plant_tail", self.solver, dae, 0.0, grid,
+                                       {"reltol": self.rtol, "abstol": self.atol, "max_num_steps": 1_000_000})
+        return cache[key]
+
+    def _input_matrix(self, signal, t: np.ndarray, params: dict, n_steps: int) -> np.ndarray:
+        nu = self.model.nu
+        if signal is None:
+            signal = params.get("surface_speed")
+            if signal is None:
+                raise ValueError("no input signal and no 'surface_speed' parameter")
+        if callable(signal):
+            U = np.array([np.atleast_1d(np.asarray(signal(tk), float)) for tk in t[:-1]]).reshape(n_steps, nu)
+        else:
+            arr = np.asarray(signal, float)
+            if arr.ndim == 0:
+                U = np.full((n_steps, nu), float(arr))
+            else:
+                arr = arr.reshape(len(arr), -1)
+                if arr.shape != (n_steps, nu):
+                    raise ValueError(f"input array has shape {arr.shape}; expected ({n_steps}, {nu})")
+                U = arr
+        if not np.all(np.isfinite(U)):
+            raise ValueError("input signal must be finite")
+        return U
+
+    def _evaluate_outputs(self, X: np.ndarray, U: np.ndarray, pvec: np.ndarray) -> np.ndarray:
+        h = self.model.output_function()
+        n = X.shape[0]
+        fmap = h.map(n)
+        Y = fmap(X.T, U.T, np.repeat(pvec[:, None], n, axis=1))
+        return np.asarray(Y).T
+
+
+def _first_line(err: Exception) -> str:
+    lines = [ln for ln in str(err).splitlines() if ln.strip()]
+    return lines[-1] if lines else type(err).__name__
+
+
+def simulate(params: PlantParameters, coupling: str = "two-way", duration: float = 100.0, dt: float = 1e-3,
+             rtol: float = 1e-7, atol: float = 1e-10, **kwargs) -> SimulationResult:
+    """One-call simulation of the seed-001 plant from rest (builds model and simulator)."""
+    from .model import ModelConfig, build_model
+    model = build_model(ModelConfig(coupling=coupling))
+    return Simulator(model, dt=dt, rtol=rtol, atol=atol).run(params, duration, **kwargs)
