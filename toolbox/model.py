@@ -52,23 +52,59 @@ def softplus(s):
     return ca.fmax(s, 0) + ca.log1p(ca.exp(-ca.fabs(s)))
 
 
+TOP_DRIVES = ("speed", "torque", "speed-loop")
+OSCILLATOR_MODES = ("off", "pulses", "averaged")
+
+
 @dataclass(frozen=True)
 class ModelConfig:
-    """Structural choices of the model (what is symbolic parameter vs. structure).
+    """Structural choices of the model (everything numeric is a symbolic parameter instead).
 
     Parameters
     ----------
     coupling : {"none", "one-way", "two-way"}
-        ``none``: torsional pendulum only (2 states).  ``one-way``: the lateral
-        BHA is driven by the torsion, but exerts no torque back (T_lat = 0).
-        ``two-way``: Eq. 9's T_lat acts on the string.
+        ``none``: torsion only.  ``one-way``: the lateral BHA is driven by the torsion
+        but exerts no torque back (T_lat = 0).  ``two-way``: Eq. 9's T_lat acts on the BHA.
+    bit_rock : {"tucker-wang", "stribeck"}
+        Bit-rock law (toolbox/bitrock.py).
+    string_elements : int
+        ``1``: the paper's pendulum (inertia I_m = I_BHA + I_pipe/3, spring k_t).
+        ``N > 1``: the pipe lumped into N springs ``N k_t`` with relative dampers ``N c_t``
+        and N nodes of inertia ``I_pipe/N`` (the bottom node ``I_pipe/(2N) + I_BHA``).
+    top_drive : {"speed", "torque", "speed-loop"}
+        ``speed``: ideal speed source, input ``top_drive_speed`` (the paper).  ``torque``:
+        top-drive inertia driven by input ``motor_torque`` (saturated at the limit).
+        ``speed-loop``: the same with a built-in PI speed loop, input ``speed_reference``.
+    bit_dof : bool
+        Add a bit + bit-sub inertia below the BHA, linked by the tool's spring and damper.
+    oscillator : {"off", "pulses", "averaged"}
+        Hydraulic torsional oscillator: ``pulses`` resolves each impact (phase state,
+        needs ``bit_dof``); ``averaged`` replaces the bit-rock law by its average over the
+        impact-induced dither (toolbox/averaged.py).  Both add the input ``flow`` [m^3/s].
     """
 
     coupling: str = "two-way"
+    bit_rock: str = "tucker-wang"
+    string_elements: int = 1
+    top_drive: str = "speed"
+    bit_dof: bool = False
+    oscillator: str = "off"
 
     def __post_init__(self) -> None:
+        from .bitrock import BIT_ROCK_LAWS
         if self.coupling not in COUPLINGS:
             raise ValueError(f"coupling = {self.coupling!r}: must be one of {', '.join(COUPLINGS)}")
+        if self.bit_rock not in BIT_ROCK_LAWS:
+            raise ValueError(f"bit_rock = {self.bit_rock!r}: must be one of {', '.join(BIT_ROCK_LAWS)}")
+        if not (isinstance(self.string_elements, int) and self.string_elements >= 1):
+            raise ValueError(f"string_elements = {self.string_elements!r}: must be an integer >= 1")
+        if self.top_drive not in TOP_DRIVES:
+            raise ValueError(f"top_drive = {self.top_drive!r}: must be one of {', '.join(TOP_DRIVES)}")
+        if self.oscillator not in OSCILLATOR_MODES:
+            raise ValueError(f"oscillator = {self.oscillator!r}: must be one of {', '.join(OSCILLATOR_MODES)}")
+        if self.oscillator == "pulses" and not self.bit_dof:
+            raise ValueError("oscillator = 'pulses' needs bit_dof = True: the tool's impacts are internal "
+                             "torques between bit and BHA and cancel on a single rigid body")
 
     @property
     def lateral(self) -> bool:
@@ -158,6 +194,25 @@ class SymbolicModel:
         """The paper's initial condition: string untwisted, bit at rest, BHA centred at rest."""
         return np.zeros(self.nx)
 
+    def default_input(self, params: dict) -> np.ndarray:
+        """Constant input from the operating point: speed (or speed reference) and flow.
+
+        For a torque-driven top drive the default motor torque is the steady bit torque at
+        ``surface_speed`` (what holds the string at that speed once it gets there).
+        """
+        from .bitrock import bit_rock_torque
+        values = []
+        for name in self.input_names:
+            if name in ("top_drive_speed", "speed_reference"):
+                values.append(params["surface_speed"])
+            elif name == "flow":
+                values.append(params.get("flow_rate", 0.0))
+            elif name == "motor_torque":
+                values.append(float(bit_rock_torque(self.config.bit_rock, float(params["surface_speed"]), params)))
+            else:  # pragma: no cover - every input above has a default
+                raise KeyError(f"no default for input '{name}'")
+        return np.array(values, dtype=float)
+
 
 def _index(names: tuple[str, ...], name: str, kind: str) -> int:
     try:
@@ -166,58 +221,129 @@ def _index(names: tuple[str, ...], name: str, kind: str) -> int:
         raise KeyError(f"unknown {kind} '{name}' (known: {', '.join(names)})") from None
 
 
-def build_model(config: ModelConfig | None = None, parameter_names: tuple[str, ...] | None = None) -> SymbolicModel:
-    """Build the symbolic seed-001 plant.
+def build_model(config: ModelConfig | None = None, parameter_names: tuple[str, ...] | None = None,
+                oscillator_tool=None) -> SymbolicModel:
+    """Build the symbolic plant.
 
     Parameters
     ----------
     config : ModelConfig, optional
-        Structural choices; default two-way coupling.
+        Structural choices; default: the paper's two-way coupled pendulum.
     parameter_names : tuple of str, optional
         Names of the symbolic parameters, default those of the ``seed001`` preset.
         Every physical constant is a symbol, so a sweep never rebuilds the model.
+    oscillator_tool : optional
+        The oscillator (toolbox.oscillator) when ``config.oscillator != "off"``; its
+        characteristics enter as constants, the flow as an input.
 
     Returns
     -------
     SymbolicModel
     """
+    from .bitrock import bit_rock_torque
+
     config = config or ModelConfig()
     if parameter_names is None:
         from .parameters import seed001
         parameter_names = tuple(seed001().names())
+    if config.oscillator != "off" and oscillator_tool is None:
+        from .oscillator import seed000
+        oscillator_tool = seed000()
     p = ca.SX.sym("p", len(parameter_names))
     P = {name: p[i] for i, name in enumerate(parameter_names)}
 
-    twist = ca.SX.sym("twist")
-    bit_speed = ca.SX.sym("bit_speed")
-    omega_td = ca.SX.sym("top_drive_speed")
-    u = omega_td
+    states: list[ca.SX] = []
+    names: list[str] = []
+    units: list[str] = []
+    rhs: list[ca.SX] = []
+    inputs: list[tuple[str, str, ca.SX]] = []
+    out: list[tuple[str, str, ca.SX]] = []
 
-    T_bit = tucker_wang_torque(bit_speed, P["wob"], P["b0"], P["b1"], P["b2"], P["b3"])
-    surface_torque = P["torsional_stiffness"] * twist + P["torsional_damping"] * (omega_td - bit_speed)
+    def state(name: str, unit: str) -> ca.SX:
+        sym = ca.SX.sym(name)
+        states.append(sym)
+        names.append(name)
+        units.append(unit)
+        rhs.append(ca.SX(0))  # filled below
+        return sym
 
-    states = [twist, bit_speed]
-    names = ["twist", "bit_speed"]
-    units = ["rad", "rad/s"]
-    out: list[tuple[str, str, ca.SX]] = [
-        ("bit_speed", "rad/s", bit_speed),
-        ("twist", "rad", twist),
-        ("top_drive_speed", "rad/s", omega_td),
-        ("surface_torque", "N m", surface_torque),
-        ("bit_torque", "N m", T_bit),
-    ]
+    def set_rhs(sym: ca.SX, expr) -> None:
+        rhs[names.index(sym.name())] = expr
 
-    if not config.lateral:
-        accel = (surface_torque - T_bit) / P["string_inertia"]
-        rhs = ca.vertcat(omega_td - bit_speed, accel)
-        out.append(("lateral_torque", "N m", ca.SX(0)))
+    def add_input(name: str, unit: str) -> ca.SX:
+        sym = ca.SX.sym(name)
+        inputs.append((name, unit, sym))
+        return sym
+
+    N = config.string_elements
+    k_e = N * P["torsional_stiffness"]
+    c_e = N * P["torsional_damping"]
+
+    # --- top drive --------------------------------------------------------------------------
+    if config.top_drive == "speed":
+        omega_td = add_input("top_drive_speed", "rad/s")
     else:
-        phi = ca.SX.sym("bit_angle")
-        x, y, vx, vy = ca.SX.sym("x"), ca.SX.sym("y"), ca.SX.sym("vx"), ca.SX.sym("vy")
-        states += [phi, x, y, vx, vy]
-        names += ["bit_angle", "x", "y", "vx", "vy"]
-        units += ["rad", "m", "m", "m/s", "m/s"]
+        command = add_input("motor_torque" if config.top_drive == "torque" else "speed_reference",
+                            "N m" if config.top_drive == "torque" else "rad/s")
+        omega_td = state("top_drive_speed", "rad/s")
 
+    # --- drill string: N twists and N node speeds (node N is the BHA) ------------------------
+    twists, speeds = [], []
+    for j in range(1, N + 1):
+        twists.append(state("twist" if N == 1 else f"twist_{j}", "rad"))
+        bottom = j == N
+        if bottom:
+            speeds.append(state("bha_speed" if config.bit_dof else "bit_speed", "rad/s"))
+        else:
+            speeds.append(state(f"pipe_speed_{j}", "rad/s"))
+    node_speed = [omega_td] + speeds
+    element_torque = [k_e * twists[j] + c_e * (node_speed[j] - node_speed[j + 1]) for j in range(N)]
+    for j in range(N):
+        set_rhs(twists[j], node_speed[j] - node_speed[j + 1])
+    if N == 1:
+        node_inertia = [P["string_inertia"]]
+    else:
+        I_p = 3.0 * (P["string_inertia"] - P["bha_inertia"])
+        node_inertia = [I_p / N] * (N - 1) + [I_p / (2 * N) + P["bha_inertia"]]
+    bha_speed = speeds[-1]
+
+    # --- bit below the tool, and the oscillator -----------------------------------------------
+    flow = add_input("flow", "m^3/s") if config.oscillator != "off" else None
+    if config.bit_dof:
+        tool_twist = state("tool_twist", "rad")
+        bit_speed = state("bit_speed", "rad/s")
+        tool_torque = P["tool_stiffness"] * tool_twist + P["tool_damping"] * (bha_speed - bit_speed)
+        set_rhs(tool_twist, bha_speed - bit_speed)
+    else:
+        bit_speed = bha_speed
+        tool_torque = None
+    if config.oscillator == "pulses":
+        from .oscillator import impact_frequency_expr, impact_torque_expr
+        phase = state("oscillator_phase", "cycles")
+        set_rhs(phase, impact_frequency_expr(oscillator_tool, flow))
+        osc_torque = impact_torque_expr(oscillator_tool, phase, flow)
+    else:
+        osc_torque = ca.SX(0)
+    if config.oscillator == "averaged":
+        from .averaged import averaged_bit_torque_expr
+        T_bit = averaged_bit_torque_expr(config.bit_rock, bit_speed, P, flow, oscillator_tool)
+    else:
+        T_bit = bit_rock_torque(config.bit_rock, bit_speed, P)
+
+    surface_torque = element_torque[0]
+    # Load on the BHA node from below: the tool link (with the oscillator's reaction), or the bit itself.
+    bha_load = (tool_torque + osc_torque) if config.bit_dof else T_bit
+
+    # --- lateral BHA ---------------------------------------------------------------------------
+    T_lat = ca.SX(0)
+    lateral_out: list[tuple[str, str, ca.SX]] = []
+    if config.lateral:
+        phi = state("bha_angle" if config.bit_dof else "bit_angle", "rad")
+        x, y = state("x", "m"), state("y", "m")
+        vx, vy = state("vx", "m/s"), state("vy", "m/s")
+        set_rhs(phi, bha_speed)
+        set_rhs(x, vx)
+        set_rhs(y, vy)
         m_t, e = P["bha_mass"], P["eccentricity"]
         L, R_co = P["bha_length"], 0.5 * P["bha_outer_diameter"]
         c_h = P["hydraulic_damping"]
@@ -227,34 +353,39 @@ def build_model(config: ModelConfig | None = None, parameter_names: tuple[str, .
         v_theta = (x * vy - y * vx) / r                       # r theta'
         width = P["contact_width"]
         F_n = P["contact_stiffness"] * width * softplus((r - P["radial_clearance"]) / width)
-        v_rel = bit_speed * R_co + v_theta                      # contact-point slip speed (Eq. 7)
+        v_rel = bha_speed * R_co + v_theta                      # contact-point slip speed (Eq. 7)
         F_fat = P["wall_friction"] * ca.tanh(v_rel / P["friction_velocity"]) * F_n
         k_lat = (P["youngs_modulus"] * P["area_moment"] * math.pi**4 / (2 * L**3)
                  - T_bit * math.pi**3 / (2 * L**2) - P["wob"] * math.pi**2 / (2 * L))
         cphi, sphi = ca.cos(phi), ca.sin(phi)
-
         # Eq. 9, written without 1/r: r' sin(phi-theta) - r theta' cos(phi-theta) = vx sin(phi) - vy cos(phi).
         cos_rel = (cphi * x + sphi * y) / r                     # cos(phi - theta)
         sin_rel = (sphi * x - cphi * y) / r                     # sin(phi - theta)
         T_lat_eq9 = (-c_h * speed * e * (vx * sphi - vy * cphi)
                      - F_n * e * sin_rel
                      - F_fat * (R_co - e * cos_rel))
-        T_lat = T_lat_eq9 if config.coupling == "two-way" else ca.SX(0)
+        if config.coupling == "two-way":
+            T_lat = T_lat_eq9
+    bha_accel = (element_torque[-1] - bha_load + T_lat) / node_inertia[-1]
+    set_rhs(bha_speed, bha_accel)
+    for j in range(N - 1):
+        set_rhs(speeds[j], (element_torque[j] - element_torque[j + 1]) / node_inertia[j])
+    if config.bit_dof:
+        set_rhs(bit_speed, (tool_torque + osc_torque - T_bit) / P["bit_inertia"])
 
-        accel = (surface_torque - T_bit + T_lat) / P["string_inertia"]
+    if config.lateral:
         g_x = P["gravity"] * ca.sin(P["inclination"])
         # Unbalance: m_t e (phi'^2 - i phi'') e^{i phi}  (m_t in both lines; seeds README item 6).
-        ax = (-c_h * speed * vx - k_lat * x + m_t * g_x + m_t * e * (bit_speed**2 * cphi + accel * sphi)
+        ax = (-c_h * speed * vx - k_lat * x + m_t * g_x + m_t * e * (bha_speed**2 * cphi + bha_accel * sphi)
               - F_n * er_x + F_fat * er_y) / m_t
-        ay = (-c_h * speed * vy - k_lat * y + m_t * e * (bit_speed**2 * sphi - accel * cphi)
+        ay = (-c_h * speed * vy - k_lat * y + m_t * e * (bha_speed**2 * sphi - bha_accel * cphi)
               - F_n * er_y - F_fat * er_x) / m_t
-        rhs = ca.vertcat(omega_td - bit_speed, accel, bit_speed, vx, vy, ax, ay)
-        r_true = ca.sqrt(x**2 + y**2)
-        out += [
-            ("lateral_torque", "N m", T_lat),
+        set_rhs(vx, ax)
+        set_rhs(vy, ay)
+        lateral_out = [
             ("x", "m", x),
             ("y", "m", y),
-            ("radial_displacement", "m", r_true),
+            ("radial_displacement", "m", ca.sqrt(x**2 + y**2)),
             ("whirl_angle", "rad", ca.atan2(y, x)),
             ("contact_force", "N", F_n),
             ("friction_force", "N", F_fat),
@@ -262,14 +393,50 @@ def build_model(config: ModelConfig | None = None, parameter_names: tuple[str, .
             ("slip_velocity", "m/s", v_rel),
         ]
 
-    x_vec = ca.vertcat(*states)
+    # --- top-drive dynamics -------------------------------------------------------------------
+    if config.top_drive != "speed":
+        limit = P["motor_torque_limit"]
+        if config.top_drive == "torque":
+            demand = command
+        else:
+            integral = state("speed_loop_integral", "N m")
+            error = command - omega_td
+            demand = P["speed_loop_gain"] * error + integral
+        motor_torque = ca.fmin(ca.fmax(demand, -limit), limit)
+        if config.top_drive == "speed-loop":
+            # Back-calculation anti-windup with a 0.1 s time constant.
+            set_rhs(integral, P["speed_loop_integral_gain"] * error + (motor_torque - demand) / 0.1)
+        set_rhs(omega_td, (motor_torque - surface_torque) / P["top_drive_inertia"])
+        out.append(("motor_torque", "N m", motor_torque))
+
+    total_twist = twists[0] if N == 1 else sum(twists[1:], twists[0])
+    out = [
+        ("bit_speed", "rad/s", bit_speed),
+        ("twist", "rad", total_twist),
+        ("top_drive_speed", "rad/s", omega_td),
+        ("surface_torque", "N m", surface_torque),
+        ("bit_torque", "N m", T_bit),
+        ("lateral_torque", "N m", T_lat),
+    ] + out + lateral_out
+    if config.bit_dof:
+        out += [("bha_speed", "rad/s", bha_speed), ("tool_torque", "N m", tool_torque)]
+    if config.oscillator != "off":
+        out += [("oscillator_torque", "N m", osc_torque), ("flow", "m^3/s", flow)]
+
+    label = "-".join(filter(None, [
+        "seed001", config.coupling,
+        None if config.bit_rock == "tucker-wang" else config.bit_rock,
+        None if N == 1 else f"N{N}",
+        None if config.top_drive == "speed" else f"td-{config.top_drive}",
+        "bit" if config.bit_dof else None,
+        None if config.oscillator == "off" else f"osc-{config.oscillator}"]))
     return SymbolicModel(
-        name=f"seed001-{config.coupling}",
+        name=label,
         config=config,
-        x=x_vec, u=ca.vertcat(u), p=p, rhs=rhs,
+        x=ca.vertcat(*states), u=ca.vertcat(*[i[2] for i in inputs]), p=p, rhs=ca.vertcat(*rhs),
         y=ca.vertcat(*[o[2] for o in out]),
         state_names=tuple(names), state_units=tuple(units),
-        input_names=("top_drive_speed",), input_units=("rad/s",),
+        input_names=tuple(i[0] for i in inputs), input_units=tuple(i[1] for i in inputs),
         parameter_names=tuple(parameter_names),
         output_names=tuple(o[0] for o in out), output_units=tuple(o[1] for o in out),
     )

@@ -35,6 +35,8 @@ __all__ = [
     "BitRockParameters",
     "BoreholeParameters",
     "OperatingPoint",
+    "TopDriveParameters",
+    "BitToolParameters",
     "PlantParameters",
     "PipeSection",
     "DrillStringGeometry",
@@ -94,6 +96,19 @@ class DrillStringParameters(_Validated):
     torsional_stiffness: float = _p("N m/rad", _T1 + "; unit corrected", "torsional stiffness k_t of the drill pipe")
     torsional_damping: float = _p("N m s/rad", _T1 + "; unit corrected",
                                   "torsional damping c_t (Rayleigh: 0.35 I_m + 0.06 k_t)", nonnegative=True)
+    bha_inertia: float = _p("kg m^2", "seeds README geometry: 171.3 m HWDP + 294.9 m collars, rho = 7800",
+                            "inertia of the torsionally rigid BHA (used when the pipe is split into N > 1 elements)",
+                            default=233.38)
+
+    def _check(self) -> None:
+        if self.bha_inertia >= self.string_inertia:
+            raise ParameterError(f"bha_inertia = {self.bha_inertia:g} kg m^2: must be < string_inertia "
+                                 f"= {self.string_inertia:g} kg m^2 (I_m = I_BHA + I_pipe/3)")
+
+    @property
+    def pipe_inertia(self) -> float:
+        """I_pipe = 3 (I_m - I_BHA) [kg m^2] (Eq. 4 solved for the pipe)."""
+        return 3.0 * (self.string_inertia - self.bha_inertia)
 
 
 @dataclass(frozen=True)
@@ -140,6 +155,16 @@ class BitRockParameters(_Validated):
     b1: float = _p("s/rad", _T1, "tanh steepness b1", nonnegative=True)
     b2: float = _p("s/rad", _T1, "velocity-weakening gain b2", nonnegative=True)
     b3: float = _p("s^2/rad^2", _T1, "velocity-weakening decay b3", nonnegative=True)
+    # Stribeck-type law with static friction (alternative to Tucker-Wang; toolbox/bitrock.py).
+    # Defaults match Tucker-Wang at 220 kN: peak ~2.5 W b0 near rest, ~1.1 W b0 when drilling.
+    stribeck_static: float = _p("-", "this toolbox (matches the Tucker-Wang peak)",
+                                "Stribeck static torque ratio: T_static = W_ob b0 stribeck_static", default=2.5)
+    stribeck_kinetic: float = _p("-", "this toolbox (matches Tucker-Wang at 12.57 rad/s)",
+                                 "Stribeck kinetic torque ratio at high speed", default=1.1, nonnegative=True)
+    stribeck_velocity: float = _p("rad/s", "this toolbox", "Stribeck decay speed of static to kinetic friction",
+                                  default=1.0)
+    stribeck_regularisation: float = _p("rad/s", "this toolbox", "tanh regularisation speed of the Stribeck "
+                                        "law's sign function (small: near-static friction)", default=0.01)
 
 
 @dataclass(frozen=True)
@@ -156,12 +181,41 @@ class BoreholeParameters(_Validated):
 
 
 @dataclass(frozen=True)
+class TopDriveParameters(_Validated):
+    """Top drive driven by a motor torque, with a torque limit and an optional PI speed loop."""
+
+    top_drive_inertia: float = _p("kg m^2", "large top drive, rotor + gearbox referred to the string "
+                                  "(Kyllingstad & Nessjoen, SPE/IADC 119660, 2009: ~2900 kg m^2)",
+                                  "top-drive inertia J_td", default=2900.0)
+    motor_torque_limit: float = _p("N m", "typical large top drive continuous torque", "motor torque limit",
+                                   default=60e3)
+    speed_loop_gain: float = _p("N m s/rad", "this toolbox: a stiff speed loop (bandwidth ~ gain/J_td = 34 rad/s)",
+                                "proportional gain of the built-in speed loop", default=1e5, nonnegative=True)
+    speed_loop_integral_gain: float = _p("N m/rad", "this toolbox", "integral gain of the built-in speed loop",
+                                         default=2e5, nonnegative=True)
+
+
+@dataclass(frozen=True)
+class BitToolParameters(_Validated):
+    """Bit + bit sub below the oscillator, linked to the BHA by the tool's torsional spring."""
+
+    bit_inertia: float = _p("kg m^2", "this toolbox (bit + bit sub, order of seed 000 Eq. 39's J_d)",
+                            "inertia of the bit and bit sub below the tool", default=1.0)
+    tool_stiffness: float = _p("N m/rad", "this toolbox (order of seed 000 Eq. 39's K_d)",
+                               "torsional stiffness of the tool between BHA and bit", default=1e6)
+    tool_damping: float = _p("N m s/rad", "this toolbox: > |dT_bit/dphi'| (~4000) keeps the bit mode stable",
+                             "torsional damping of the tool link", default=1e4, nonnegative=True)
+
+
+@dataclass(frozen=True)
 class OperatingPoint(_Validated):
     """Weight on bit and the default (constant) top-drive speed."""
 
     wob: float = _p("N", "Fig. 2 (160 kN, 220 kN)", "weight on bit W_ob", nonnegative=True)
     surface_speed: float = _p("rad/s", "Fig. 2 (10.47, 12.57 rad/s)",
                               "top-drive speed Omega (default constant input)", nonnegative=True)
+    flow_rate: float = _p("m^3/s", "seed 000 (20-30 L/s)", "mud flow through the oscillator (default constant input)",
+                          nonnegative=True, default=0.0)
 
 
 def tucker_wang_torque(speed, wob: float, b0: float, b1: float, b2: float, b3: float):
@@ -190,7 +244,7 @@ class ParameterInfo:
     group: str
 
 
-_GROUPS = ("drill_string", "bha", "bit_rock", "borehole", "operating")
+_GROUPS = ("drill_string", "bha", "bit_rock", "borehole", "top_drive", "bit_tool", "operating")
 
 
 @dataclass(frozen=True)
@@ -208,6 +262,8 @@ class PlantParameters:
     bit_rock: BitRockParameters
     borehole: BoreholeParameters
     operating: OperatingPoint
+    top_drive: TopDriveParameters = field(default_factory=TopDriveParameters)
+    bit_tool: BitToolParameters = field(default_factory=BitToolParameters)
 
     def __post_init__(self) -> None:
         self._check_buckling()
@@ -364,6 +420,10 @@ class DrillStringGeometry:
         bha = sum(rho * s.polar_moment * s.length for s in self.bha)
         return bha + pipe / 3.0
 
+    def bha_inertia(self) -> float:
+        """I_BHA [kg m^2]: the torsionally rigid sections."""
+        return sum(self.steel_density * s.polar_moment * s.length for s in self.bha)
+
     def torsional_stiffness(self) -> float:
         """k_t of the pipe sections in series [N m/rad]."""
         return 1.0 / sum(s.length / (self.shear_modulus * s.polar_moment) for s in self.pipe)
@@ -428,7 +488,8 @@ def from_geometry(geometry: DrillStringGeometry, *, eccentricity: float = 0.014,
         drill_string=DrillStringParameters(
             string_inertia=geometry.string_inertia(),
             torsional_stiffness=geometry.torsional_stiffness(),
-            torsional_damping=geometry.torsional_damping()),
+            torsional_damping=geometry.torsional_damping(),
+            bha_inertia=geometry.bha_inertia()),
         bha=BHAParameters(
             bha_mass=geometry.bha_mass(), eccentricity=eccentricity, bha_length=geometry.lateral_length,
             bha_outer_diameter=c.outer_diameter, bha_inner_diameter=c.inner_diameter,

@@ -217,9 +217,10 @@ class Simulator:
         x0 : ndarray, shape (nx,), optional
             Initial state; default the rest state (paper's start-up).
         input_signal : callable, ndarray or float, optional
-            Top-drive speed [rad/s]: a callable ``u(t) -> (nu,)`` evaluated at the start of
-            each step, an array of shape (n_steps, nu), or a constant.  Default:
-            ``params.surface_speed``.
+            Inputs in the order of ``model.input_names`` (e.g. top-drive speed [rad/s]): a
+            callable ``u(t) -> (nu,)`` evaluated at the start of each step, an array of shape
+            (n_steps, nu) or (nu,), or a scalar for a one-input model.  Default:
+            :meth:`SymbolicModel.default_input` (``surface_speed``, ``flow_rate``).
         """
         model = self.model
         if isinstance(params, PlantParameters):
@@ -291,15 +292,17 @@ class Simulator:
     def _input_matrix(self, signal, t: np.ndarray, params: dict, n_steps: int) -> np.ndarray:
         nu = self.model.nu
         if signal is None:
-            signal = params.get("surface_speed")
-            if signal is None:
-                raise ValueError("no input signal and no 'surface_speed' parameter")
+            signal = self.model.default_input(params)[None, :].repeat(n_steps, axis=0)
         if callable(signal):
             U = np.array([np.atleast_1d(np.asarray(signal(tk), float)) for tk in t[:-1]]).reshape(n_steps, nu)
         else:
             arr = np.asarray(signal, float)
             if arr.ndim == 0:
+                if nu != 1:
+                    raise ValueError(f"a scalar input needs a one-input model; this one has {self.model.input_names}")
                 U = np.full((n_steps, nu), float(arr))
+            elif arr.ndim == 1 and arr.shape == (nu,) and n_steps != nu:
+                U = np.repeat(arr[None, :], n_steps, axis=0)
             else:
                 arr = arr.reshape(len(arr), -1)
                 if arr.shape != (n_steps, nu):

@@ -1,0 +1,492 @@
+"""Scalar metrics of a simulated drill-string response (stick-slip and whirl).
+
+:func:`compute_metrics` reduces a :class:`~toolbox.simulation.SimulationResult`
+to a frozen :class:`Metrics` record over an analysis window (by default the
+last 30 % of the run).  :func:`whirl_spectrogram` gives the time-frequency
+picture of the lateral motion used in the figures (the paper's Fig. 4).
+
+All quantities are SI (rad/s, s, m, N, Hz).  A field is ``None`` where it is
+undefined: lateral fields of a torsion-only run, the stick-slip period when
+there is no stick-slip cycle, the whirl frequency when the BHA does not move.
+
+Conventions and pitfalls (see ``shared/seeds/README.md``, "Seed 001"):
+
+* **Stick is creep.** The Tucker-Wang law (tanh regularisation) acts as a
+  steep viscous damper near zero speed: in the severe cases the bit creeps at
+  0.1-0.2 rad/s while the string winds up and never falls below 0.1 rad/s.
+  A 0.1 rad/s threshold therefore reports *no* stick at all.  Two stick
+  fractions are reported: ``stick_fraction`` at ``stick_threshold``
+  (default 0.1 rad/s) and ``stick_fraction_creep`` at ``creep_threshold``
+  (default 0.5 rad/s), which catches the creep.
+* **The period does not depend on a threshold.** ``stick_slip_period`` is the
+  mean time between successive upward crossings of the window's mean bit
+  speed (with hysteresis), so it is independent of the stick thresholds.
+* **Two SSI variants exist in the literature.**  ``ssi`` is
+  ``(max - min) / (2 mean)``; ``ssi_peak_to_mean`` is ``(max - min) / mean``
+  (twice ``ssi``).  Thresholds quoted for one do not apply to the other.
+* **Whirl sign.** ``z = x + i y`` with the bit turning in the positive
+  (counter-clockwise) sense: a positive frequency is forward whirl, a
+  negative one backward whirl.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+from dataclasses import dataclass
+from typing import Any, Mapping
+
+import numpy as np
+
+__all__ = [
+    "Metrics",
+    "compute_metrics",
+    "whirl_spectrogram",
+    "whirl_frequency",
+    "stick_slip_period",
+    "lateral_natural_frequency_hz",
+    "rolling_frequency_hz",
+    "DEFAULT_WINDOW_FRACTION",
+    "MIN_WINDOW_SAMPLES",
+]
+
+#: Fraction of the run analysed when no ``window_start`` is given (the last 30 %).
+DEFAULT_WINDOW_FRACTION = 0.3
+#: Fewest samples an analysis window may hold.
+MIN_WINDOW_SAMPLES = 16
+
+_EQ13_NAMES = ("youngs_modulus", "area_moment", "bha_length", "wob", "b0", "b1", "b2", "b3", "bha_mass")
+_EQ14_NAMES = ("bha_outer_diameter", "radial_clearance")
+
+
+@dataclass(frozen=True)
+class Metrics:
+    """Scalar metrics of one run over an analysis window.
+
+    Attributes
+    ----------
+    window_start, window_end : float
+        Analysis window [s] (absolute simulation time).
+    ssi : float or None
+        Stick-slip index ``(max - min) / (2 mean)`` of the bit speed over the
+        window [-]; ``None`` if the mean bit speed is not positive.
+    ssi_peak_to_mean : float or None
+        The other common variant, ``(max - min) / mean`` [-] (= 2 ``ssi``).
+    stick_fraction : float
+        Fraction of window samples with bit speed below ``stick_threshold`` [-].
+    stick_fraction_creep : float
+        Fraction of window samples with bit speed below ``creep_threshold`` [-]
+        (catches the 0.1-0.2 rad/s creep of the tanh law).
+    stick_threshold, creep_threshold : float
+        The thresholds used [rad/s].
+    stick_slip_period : float or None
+        Mean time between successive upward crossings of the mean bit speed
+        [s]; ``None`` if fewer than two full cycles lie in the window or the
+        oscillation is negligible (``ssi`` below ``min_oscillation_ssi``).
+    stick_slip_cycles : float
+        Number of full cycles the period was averaged over (0 if none).
+    min_bit_speed, mean_bit_speed, max_bit_speed : float
+        Bit speed statistics over the window [rad/s].
+    whirl_frequency_hz : float or None
+        Dominant frequency of ``z = x + i y`` [Hz] (complex FFT of the window,
+        mean removed); negative = backward whirl.  ``None`` without lateral
+        states or if the orbit does not move (rms about its centre below
+        ``min_whirl_amplitude``).
+    contact_fraction : float or None
+        Fraction of window samples in wall contact [-]: ``contact_force`` above
+        ``contact_force_threshold``; if the run has no ``contact_force`` output,
+        ``r >= radial_clearance``.  ``None`` without lateral states.
+    contact_force_threshold : float
+        The force threshold used [N].
+    max_radial_displacement, mean_radial_displacement : float or None
+        Largest and mean ``r = |z|`` over the window [m].
+    lateral_natural_frequency_hz : float or None
+        Eq. 13, ``sqrt(k(phi')/m_t) / (2 pi)`` [Hz] with ``k`` of Eq. 5
+        evaluated at the window's mean bit speed (T_bit included); ``None``
+        if parameters are missing or ``k <= 0``.
+    rolling_frequency_hz : float or None
+        Eq. 14, ``-R_co phi' / r_c / (2 pi)`` [Hz] with the window's mean bit
+        speed and ``R_co = D_co / 2``; ``None`` if parameters are missing.
+    """
+
+    window_start: float
+    window_end: float
+    ssi: float | None
+    ssi_peak_to_mean: float | None
+    stick_fraction: float
+    stick_fraction_creep: float
+    stick_threshold: float
+    creep_threshold: float
+    stick_slip_period: float | None
+    stick_slip_cycles: float
+    min_bit_speed: float
+    mean_bit_speed: float
+    max_bit_speed: float
+    whirl_frequency_hz: float | None
+    contact_fraction: float | None
+    contact_force_threshold: float
+    max_radial_displacement: float | None
+    mean_radial_displacement: float | None
+    lateral_natural_frequency_hz: float | None
+    rolling_frequency_hz: float | None
+
+    def as_dict(self) -> dict[str, float | None]:
+        """Field name -> plain ``float`` or ``None`` (JSON-serialisable).
+
+        The keys ``ssi``, ``stick_fraction``, ``mean_bit_speed``,
+        ``max_bit_speed``, ``min_bit_speed``, ``stick_slip_period``,
+        ``whirl_frequency_hz``, ``contact_fraction`` and
+        ``max_radial_displacement`` are a public (command-line) contract.
+        """
+        out: dict[str, float | None] = {}
+        for f in dataclasses.fields(self):
+            v = getattr(self, f.name)
+            out[f.name] = None if v is None else float(v)
+        return out
+
+
+# ------------------------------------------------------------------------------------------------
+# Building blocks (usable on plain arrays)
+# ------------------------------------------------------------------------------------------------
+def stick_slip_period(time: np.ndarray, speed: np.ndarray, hysteresis: float = 0.1) -> tuple[float | None, int]:
+    """Period of an oscillation from upward crossings of its mean level.
+
+    Parameters
+    ----------
+    time : ndarray, shape (n,)
+        Sample times [s], increasing.
+    speed : ndarray, shape (n,)
+        Signal (bit speed [rad/s]).
+    hysteresis : float
+        A crossing counts only after the signal has been below
+        ``mean - hysteresis * (max - min)`` since the previous one, so that
+        noise around the mean level does not produce spurious crossings [-].
+
+    Returns
+    -------
+    period : float or None
+        Mean time between successive crossings [s] (crossing times linearly
+        interpolated); ``None`` if fewer than three crossings (two full
+        cycles) are found.
+    cycles : int
+        Number of full cycles averaged over.
+    """
+    t = np.asarray(time, float)
+    s = np.asarray(speed, float)
+    if t.shape != s.shape or t.ndim != 1:
+        raise ValueError(f"time and speed must be 1-D of equal length, got {t.shape} and {s.shape}")
+    level = float(np.mean(s))
+    low = level - hysteresis * float(np.ptp(s))
+    crossings: list[float] = []
+    # Indices where the signal goes from below the mean level to at/above it.
+    up = np.flatnonzero((s[:-1] < level) & (s[1:] >= level))
+    below_idx = np.flatnonzero(s < low)
+    last = -1
+    for i in up:
+        # armed if the signal was below the low level at some sample in (last, i]
+        j = np.searchsorted(below_idx, last + 1)
+        armed = j < len(below_idx) and below_idx[j] <= i
+        if armed:
+            frac = (level - s[i]) / (s[i + 1] - s[i])
+            crossings.append(float(t[i] + frac * (t[i + 1] - t[i])))
+            last = i
+    if len(crossings) < 3:
+        return None, max(len(crossings) - 1, 0)
+    c = np.asarray(crossings)
+    return float(np.mean(np.diff(c))), len(c) - 1
+
+
+def whirl_frequency(time: np.ndarray, z: np.ndarray, min_amplitude: float = 1e-6) -> float | None:
+    """Dominant frequency [Hz] of a complex lateral signal ``z = x + i y``.
+
+    The mean of ``z`` over the window is removed before the FFT.  A whirl
+    orbit centred on the borehole axis has a window mean of order
+    ``a / (pi N)`` for ``N`` whirl cycles of radius ``a`` (the unfinished
+    last cycle), so removing it does not bias the peak; a static offset (a
+    BHA resting on the wall, gravity sag) would otherwise put the largest
+    peak at 0 Hz and mask the whirl.  A Hann window and 4x zero padding are
+    used and the peak is refined by parabolic interpolation of the log
+    magnitude, so the estimate is well inside the FFT resolution ``1/T``.
+
+    Parameters
+    ----------
+    time : ndarray, shape (n,)
+        Uniformly spaced sample times [s].
+    z : ndarray, shape (n,), complex
+        Lateral position ``x + i y`` [m].
+    min_amplitude : float
+        If the rms of ``z - mean(z)`` is below this [m], there is no whirl
+        and ``None`` is returned.
+
+    Returns
+    -------
+    float or None
+        Frequency of the largest spectral peak [Hz]; negative = backward whirl
+        (against the bit's positive rotation).
+    """
+    t = np.asarray(time, float)
+    zc = np.asarray(z, complex)
+    if t.shape != zc.shape or t.ndim != 1 or len(t) < MIN_WINDOW_SAMPLES:
+        raise ValueError(f"time and z must be 1-D of equal length >= {MIN_WINDOW_SAMPLES}, "
+                         f"got {t.shape} and {zc.shape}")
+    dt = float(t[1] - t[0])
+    zc = zc - zc.mean()
+    if float(np.sqrt(np.mean(np.abs(zc) ** 2))) < min_amplitude:
+        return None
+    n = len(zc)
+    nfft = 1 << int(math.ceil(math.log2(4 * n)))
+    spec = np.abs(np.fft.fft(zc * np.hanning(n), nfft))
+    k = int(np.argmax(spec))
+    delta = 0.0
+    if spec[k] > 0:
+        a, b, c = (np.log(max(spec[(k + d) % nfft], 1e-300)) for d in (-1, 0, 1))
+        denom = a - 2 * b + c
+        if denom < 0:
+            delta = 0.5 * (a - c) / denom
+    freq = np.fft.fftfreq(nfft, dt)
+    df = 1.0 / (nfft * dt)
+    return float(freq[k] + delta * df)
+
+
+def _param(params: Any, name: str) -> float:
+    if isinstance(params, Mapping):
+        return float(params[name])
+    return float(params[name])  # PlantParameters supports flat-name indexing
+
+
+def _has_params(params: Any, names: tuple[str, ...]) -> bool:
+    if params is None:
+        return False
+    try:
+        for n in names:
+            _param(params, n)
+    except (KeyError, ValueError, TypeError):
+        return False
+    return True
+
+
+def lateral_natural_frequency_hz(params: Any, bit_speed: float = 0.0, include_bit_torque: bool = True) -> float | None:
+    """Eq. 13: ``sqrt(k(phi') / m_t) / (2 pi)`` [Hz].
+
+    Parameters
+    ----------
+    params : PlantParameters or mapping
+        Flat parameter names -> values (``youngs_modulus``, ``area_moment``,
+        ``bha_length``, ``wob``, ``b0``..``b3``, ``bha_mass``).
+    bit_speed : float
+        Bit speed [rad/s] at which the Tucker-Wang torque of Eq. 5 is evaluated.
+    include_bit_torque : bool
+        ``False`` drops the T_bit term of Eq. 5 (the WOB term only).
+
+    Returns
+    -------
+    float or None
+        The frequency [Hz]; ``None`` if ``k <= 0`` (buckled).
+
+    Notes
+    -----
+    With Table 1 this gives 3.99 Hz at 220 kN with T_bit = 0 and 3.98 Hz with
+    it, not the 3.89 Hz printed in the paper (seeds README, item 8).
+    """
+    from .parameters import tucker_wang_torque
+    E, I_a, L = (_param(params, n) for n in ("youngs_modulus", "area_moment", "bha_length"))
+    wob, m_t = _param(params, "wob"), _param(params, "bha_mass")
+    t_bit = 0.0
+    if include_bit_torque:
+        t_bit = float(tucker_wang_torque(float(bit_speed), wob, *(_param(params, n) for n in ("b0", "b1", "b2", "b3"))))
+    k = E * I_a * math.pi**4 / (2 * L**3) - t_bit * math.pi**3 / (2 * L**2) - wob * math.pi**2 / (2 * L)
+    if k <= 0:
+        return None
+    return math.sqrt(k / m_t) / (2 * math.pi)
+
+
+def rolling_frequency_hz(params: Any, bit_speed: float) -> float:
+    """Eq. 14: backward rolling whirl ``-R_co phi' / r_c / (2 pi)`` [Hz].
+
+    Parameters
+    ----------
+    params : PlantParameters or mapping
+        Needs ``bha_outer_diameter`` (``R_co = D_co / 2``) and ``radial_clearance`` [m].
+    bit_speed : float
+        Bit speed phi' [rad/s].
+
+    Returns
+    -------
+    float
+        Negative for a positive bit speed (backward whirl) [Hz].
+    """
+    R = 0.5 * _param(params, "bha_outer_diameter")
+    return -R * float(bit_speed) / _param(params, "radial_clearance") / (2 * math.pi)
+
+
+# ------------------------------------------------------------------------------------------------
+# Metrics of a SimulationResult
+# ------------------------------------------------------------------------------------------------
+def _window(result, window_start: float | None, window_end: float | None):
+    t = np.asarray(result.time, float)
+    if t.ndim != 1 or len(t) < MIN_WINDOW_SAMPLES:
+        raise ValueError(f"the run holds {len(t)} samples; at least {MIN_WINDOW_SAMPLES} are needed")
+    t0, t1 = float(t[0]), float(t[-1])
+    if window_start is None:
+        window_start = t1 - DEFAULT_WINDOW_FRACTION * (t1 - t0)
+    end = t1 if window_end is None else float(window_end)
+    if not (math.isfinite(window_start) and math.isfinite(end)):
+        raise ValueError(f"window [{window_start}, {end}] s must be finite")
+    if window_start >= end:
+        raise ValueError(f"window_start = {window_start} s must be < window end {end} s "
+                         f"(run covers [{t0}, {t1}] s)")
+    mask = (t >= window_start - 1e-12) & (t <= end + 1e-12)
+    n = int(mask.sum())
+    if n < MIN_WINDOW_SAMPLES:
+        raise ValueError(f"window [{window_start}, {end}] s holds {n} samples of the run [{t0}, {t1}] s; "
+                         f"at least {MIN_WINDOW_SAMPLES} are needed")
+    return mask, float(window_start), end
+
+
+def _signal(result, name: str) -> np.ndarray:
+    if not result.has(name):
+        names = sorted(set(result.output_names) | set(result.state_names))
+        raise ValueError(f"the result has no '{name}' signal (available: {', '.join(names)})")
+    return np.asarray(result[name], float)
+
+
+def compute_metrics(result, window_start: float | None = None, stick_threshold: float = 0.1, *,
+                    creep_threshold: float = 0.5, window_end: float | None = None,
+                    min_oscillation_ssi: float = 0.05, contact_force_threshold: float = 1.0,
+                    min_whirl_amplitude: float = 1e-6, params: Any = None) -> Metrics:
+    """Metrics of a run over the window ``[window_start, window_end]``.
+
+    Parameters
+    ----------
+    result : SimulationResult
+        Needs a ``bit_speed`` signal; lateral metrics need ``x`` and ``y``.
+    window_start : float, optional
+        Start of the analysis window [s]; default: the last 30 % of the run.
+    stick_threshold : float
+        Bit speed [rad/s] below which a sample counts as stuck (default 0.1).
+    creep_threshold : float
+        Second, creep-catching stick threshold [rad/s] (default 0.5).
+    window_end : float, optional
+        End of the window [s]; default the end of the run.
+    min_oscillation_ssi : float
+        Below this ``ssi`` the oscillation is negligible and
+        ``stick_slip_period`` is ``None`` [-].
+    contact_force_threshold : float
+        Wall force [N] above which a sample counts as in contact (default 1 N).
+        The toolbox smooths the contact switch with a softplus of width ``w``
+        (``contact_width``, 1 um by default): 1 N is reached at
+        ``r ~ r_c - 7 w``, while rolling and impact forces are kN to tens of kN.
+    min_whirl_amplitude : float
+        rms orbit radius about its centre [m] below which there is no whirl.
+    params : PlantParameters or mapping, optional
+        Parameters for Eq. 13/14 and the clearance; default ``result.parameters``.
+
+    Returns
+    -------
+    Metrics
+
+    Raises
+    ------
+    ValueError
+        If the window is empty or too short (< 16 samples), a threshold is
+        negative, or the run has no ``bit_speed``.
+    """
+    for name, v in (("stick_threshold", stick_threshold), ("creep_threshold", creep_threshold),
+                    ("contact_force_threshold", contact_force_threshold),
+                    ("min_oscillation_ssi", min_oscillation_ssi), ("min_whirl_amplitude", min_whirl_amplitude)):
+        if not (math.isfinite(v) and v >= 0):
+            raise ValueError(f"{name} = {v!r}: must be finite and >= 0")
+    speed_all = _signal(result, "bit_speed")
+    mask, w0, w1 = _window(result, window_start, window_end)
+    t = np.asarray(result.time, float)[mask]
+    w = speed_all[mask]
+    params = result.parameters if params is None else params
+
+    w_min, w_mean, w_max = float(w.min()), float(w.mean()), float(w.max())
+    ssi = (w_max - w_min) / (2 * w_mean) if w_mean > 0 else None
+    ssi_pm = None if ssi is None else 2 * ssi
+    period, cycles = None, 0
+    if ssi is not None and ssi >= min_oscillation_ssi:
+        period, cycles = stick_slip_period(t, w)
+        if period is None:
+            cycles = 0
+
+    whirl = contact = r_max = r_mean = None
+    if result.has("x") and result.has("y"):
+        x, y = _signal(result, "x")[mask], _signal(result, "y")[mask]
+        z = x + 1j * y
+        r = np.asarray(result["radial_displacement"], float)[mask] if result.has("radial_displacement") else np.abs(z)
+        r_max, r_mean = float(r.max()), float(r.mean())
+        whirl = whirl_frequency(t, z, min_amplitude=min_whirl_amplitude)
+        if result.has("contact_force"):
+            contact = float(np.mean(np.asarray(result["contact_force"], float)[mask] > contact_force_threshold))
+        elif _has_params(params, ("radial_clearance",)):
+            contact = float(np.mean(r >= _param(params, "radial_clearance")))
+
+    f13 = lateral_natural_frequency_hz(params, w_mean) if _has_params(params, _EQ13_NAMES) else None
+    f14 = rolling_frequency_hz(params, w_mean) if _has_params(params, _EQ14_NAMES) else None
+
+    return Metrics(
+        window_start=w0, window_end=w1, ssi=ssi, ssi_peak_to_mean=ssi_pm,
+        stick_fraction=float(np.mean(w < stick_threshold)),
+        stick_fraction_creep=float(np.mean(w < creep_threshold)),
+        stick_threshold=float(stick_threshold), creep_threshold=float(creep_threshold),
+        stick_slip_period=period, stick_slip_cycles=float(cycles),
+        min_bit_speed=w_min, mean_bit_speed=w_mean, max_bit_speed=w_max,
+        whirl_frequency_hz=whirl, contact_fraction=contact, contact_force_threshold=float(contact_force_threshold),
+        max_radial_displacement=r_max, mean_radial_displacement=r_mean,
+        lateral_natural_frequency_hz=f13, rolling_frequency_hz=f14,
+    )
+
+
+def whirl_spectrogram(result, nperseg: int = 2048, noverlap: int | None = None, window: str = "hann",
+                      t_start: float | None = None, t_end: float | None = None,
+                      detrend: str | bool = "constant") -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Spectrogram of the whirl ``z = x + i y`` (two-sided; negative = backward whirl).
+
+    Parameters
+    ----------
+    result : SimulationResult
+        Needs ``x`` and ``y`` on a uniform grid.
+    nperseg : int
+        Samples per segment (2048 at dt = 1 ms: 2.05 s segments, 0.49 Hz bins).
+    noverlap : int, optional
+        Overlap in samples; default ``3 nperseg / 4``.
+    window : str
+        Taper (see :func:`scipy.signal.get_window`).
+    t_start, t_end : float, optional
+        Time span analysed [s]; default the whole run.
+    detrend : str or False
+        Per-segment detrending (default removes each segment's mean, as
+        :func:`whirl_frequency` removes the window's mean).
+
+    Returns
+    -------
+    frequencies : ndarray, shape (nf,)
+        Frequencies [Hz], ascending (fftshifted); negative = backward whirl.
+    times : ndarray, shape (nt,)
+        Segment centres [s], absolute simulation time.
+    power : ndarray, shape (nf, nt)
+        Power spectral density of z [m^2/Hz].
+
+    Raises
+    ------
+    ValueError
+        Without lateral states, or if the span holds fewer than ``nperseg`` samples.
+    """
+    from scipy import signal as sps
+    x_all, y_all = _signal(result, "x"), _signal(result, "y")
+    t_all = np.asarray(result.time, float)
+    lo = t_all[0] if t_start is None else t_start
+    hi = t_all[-1] if t_end is None else t_end
+    mask = (t_all >= lo - 1e-12) & (t_all <= hi + 1e-12)
+    n = int(mask.sum())
+    if nperseg < 2 or n < nperseg:
+        raise ValueError(f"spectrogram needs nperseg >= 2 and at least nperseg = {nperseg} samples; "
+                         f"the span [{lo}, {hi}] s holds {n}")
+    t = t_all[mask]
+    z = x_all[mask] + 1j * y_all[mask]
+    fs = 1.0 / float(t[1] - t[0])
+    f, tt, S = sps.spectrogram(z, fs=fs, window=window, nperseg=nperseg, noverlap=noverlap,
+                               return_onesided=False, detrend=detrend, scaling="density", mode="psd")
+    return np.fft.fftshift(f), tt + t[0], np.fft.fftshift(S, axes=0)
