@@ -1,0 +1,1 @@
+"""Command modules of the `stickslip` CLI; each exposes ``register(subparsers)``."""
