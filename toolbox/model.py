@@ -172,7 +172,7 @@ class SymbolicModel:
             B = ca.jacobian(self.rhs, self.u)
             C = ca.jacobian(self.y, self.x)
             D = ca.jacobian(self.y, self.u)
-            self._cache["jac"] = ca.Function("jac", [self.x, self.u, self.p], [A, B, C, D],
+            self._cache["jac"] = ca.Function("jacobians", [self.x, self.u, self.p], [A, B, C, D],
                                              ["x", "u", "p"], ["A", "B", "C", "D"])
         return self._cache["jac"]
 

@@ -172,10 +172,13 @@ class Simulator:
         Length [s] of one integrator call; the error report resolves to a chunk.
     max_steps : int
         SUNDIALS step limit per chunk.
+    jit : bool
+        Compile the right-hand side and its Jacobian with the system C compiler (needs gcc;
+        ~0.2 s once per simulator).  `stickslip bench simulate` measures what it gains.
     """
 
     def __init__(self, model: SymbolicModel, dt: float = 1e-3, solver: str = "cvodes", rtol: float = 1e-7,
-                 atol: float = 1e-10, chunk: float = 1.0, max_steps: int = 1_000_000):
+                 atol: float = 1e-10, chunk: float = 10.0, max_steps: int = 1_000_000, jit: bool = False):
         if solver not in SOLVERS:
             raise ValueError(f"solver = {solver!r}: must be one of {', '.join(SOLVERS)}")
         if not (np.isfinite(dt) and dt > 0):
@@ -184,14 +187,16 @@ class Simulator:
             raise ValueError(f"rtol = {rtol}, atol = {atol}: must be > 0")
         steps = max(1, int(round(chunk / dt)))
         self.model, self.dt, self.solver, self.rtol, self.atol = model, float(dt), solver, rtol, atol
+        self.jit = jit
         self.steps_per_chunk = steps
         dae = {"x": model.x, "u": model.u, "p": model.p, "ode": model.rhs}
         grid = self.dt * np.arange(1, steps + 1)
         opts = {"reltol": rtol, "abstol": atol, "max_num_steps": max_steps}
+        if jit:
+            opts.update({"jit": True, "compiler": "shell", "jit_options": {"flags": ["-O2"]}})
+        self._opts = opts
         self._integrator = ca.integrator("plant", solver, dae, 0.0, grid, opts)
         self._one_step = ca.integrator("plant_step", solver, dae, 0.0, self.dt, opts)
-        # Outputs of a whole chunk at once.
-        self._outputs = model.output_function().map(steps + 1)
 
     def make_step(self, x: np.ndarray, u: np.ndarray, p: np.ndarray) -> np.ndarray:
         """Advance one output step ``dt`` from state ``x`` with input ``u`` held; returns the new state."""
@@ -272,7 +277,7 @@ class Simulator:
 
         U_full = np.vstack([U[:1], U])
         Y = self._evaluate_outputs(X, U_full, pvec)
-        meta_stats = {"solver": self.solver, "rtol": self.rtol, "atol": self.atol, "dt": self.dt,
+        meta_stats = {"solver": self.solver, "rtol": self.rtol, "atol": self.atol, "dt": self.dt, "jit": self.jit,
                       "wall_time_s": wall, **{k: int(v) for k, v in counters.items()}}
         model_meta = {"name": model.name, "coupling": model.config.coupling, **(metadata or {})}
         return SimulationResult(t, X, Y, U_full, model.state_names, model.state_units, model.output_names,
@@ -285,8 +290,7 @@ class Simulator:
         if key not in cache:
             dae = {"x": self.model.x, "u": self.model.u, "p": self.model.p, "ode": self.model.rhs}
             grid = self.dt * np.arange(1, m + 1)
-            cache[key] = ca.integrator("plant_tail", self.solver, dae, 0.0, grid,
-                                       {"reltol": self.rtol, "abstol": self.atol, "max_num_steps": 1_000_000})
+            cache[key] = ca.integrator("plant_tail", self.solver, dae, 0.0, grid, self._opts)
         return cache[key]
 
     def _input_matrix(self, signal, t: np.ndarray, params: dict, n_steps: int) -> np.ndarray:
@@ -313,11 +317,9 @@ class Simulator:
         return U
 
     def _evaluate_outputs(self, X: np.ndarray, U: np.ndarray, pvec: np.ndarray) -> np.ndarray:
-        h = self.model.output_function()
-        n = X.shape[0]
-        fmap = h.map(n)
-        Y = fmap(X.T, U.T, np.repeat(pvec[:, None], n, axis=1))
-        return np.asarray(Y).T
+        # A Function called on n columns evaluates column-wise; p broadcasts (one column).
+        Y = self.model.output_function()(X.T, U.T, pvec[:, None])
+        return np.asarray(Y).reshape(self.model.ny, -1).T
 
 
 def _first_line(err: Exception) -> str:

@@ -1,0 +1,50 @@
+"""`stickslip bench simulate`: speed figures measured side by side (a benchmark, not a test)."""
+
+from __future__ import annotations
+
+from .common import finite_float, print_json
+
+
+def register(sub) -> None:
+    p = sub.add_parser("bench", help="benchmarks (wall times and ratios measured in one run)")
+    p.add_argument("target", choices=("simulate",), help="what to benchmark")
+    p.add_argument("--duration", type=finite_float, default=100.0, metavar="S", help="simulated time per case (100)")
+    p.add_argument("--scipy-horizon", type=finite_float, default=10.0, metavar="S",
+                   help="horizon of the scipy comparison for the coupled cases (10)")
+    p.add_argument("--repeats", type=int, default=3, help="timed repeats, best kept (3)")
+    p.add_argument("--no-scipy", action="store_true", help="skip the scipy comparison")
+    p.add_argument("--json", action="store_true", help="print the report as JSON")
+    p.set_defaults(func=run)
+
+
+def run(args) -> int:
+    from studies import bench_simulate
+    if args.duration <= 0 or args.scipy_horizon <= 0 or args.repeats < 1:
+        raise ValueError("--duration and --scipy-horizon must be > 0, --repeats >= 1")
+    report = bench_simulate.run(duration=args.duration, scipy_horizon=args.scipy_horizon, repeats=args.repeats,
+                                scipy=not args.no_scipy)
+    extra = _extensions(args)
+    if extra:
+        report["extensions"] = extra
+    if args.json:
+        print_json(report)
+    else:
+        print(bench_simulate.format_report(report))
+        for name, text in extra.get("_text", {}).items():
+            print()
+            print(text)
+    extra.pop("_text", None)
+    return 0
+
+
+def _extensions(args) -> dict:
+    """Benchmarks contributed by other modules (e.g. the oscillator), when they exist."""
+    out: dict = {"_text": {}}
+    import importlib.util
+    if importlib.util.find_spec("studies.bench_oscillator") is None:
+        return {}
+    from studies import bench_oscillator
+    report = bench_oscillator.run(repeats=args.repeats)
+    out["oscillator"] = report
+    out["_text"]["oscillator"] = bench_oscillator.format_report(report)
+    return out

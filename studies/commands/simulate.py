@@ -1,0 +1,71 @@
+"""`stickslip simulate`: one run of the plant from rest, and its metrics."""
+
+from __future__ import annotations
+
+import time
+
+from .common import add_plant_options, finite_float, plant_parameters, print_json
+
+METRIC_KEYS = ("ssi", "stick_fraction", "mean_bit_speed", "max_bit_speed", "min_bit_speed", "stick_slip_period",
+               "whirl_frequency_hz", "contact_fraction", "max_radial_displacement")
+
+
+def register(sub) -> None:
+    p = sub.add_parser("simulate", help="simulate the drill string from rest and print stick-slip and whirl metrics")
+    add_plant_options(p)
+    p.add_argument("--duration", type=finite_float, default=100.0, metavar="S", help="simulated time [s] (100)")
+    p.add_argument("--window", type=finite_float, metavar="S",
+                   help="length [s] of the analysis window at the end of the run (default: last 30 %%)")
+    p.add_argument("--dt", type=finite_float, default=1e-3, metavar="S", help="output step [s] (1e-3)")
+    p.add_argument("--stick-threshold", type=finite_float, default=0.1, metavar="RAD_PER_S",
+                   help="bit speed below which the bit counts as stuck [rad/s] (0.1)")
+    p.add_argument("--out", metavar="FILE", help="save the trajectory (FILE.npz + FILE.json)")
+    p.add_argument("--json", action="store_true", help="print one JSON object")
+    p.set_defaults(func=run)
+
+
+def run(args) -> int:
+    from toolbox.metrics import compute_metrics
+    from toolbox.model import ModelConfig, build_model
+    from toolbox.simulation import Simulator
+
+    params = plant_parameters(args)
+    if args.duration <= 0:
+        raise ValueError(f"--duration {args.duration:g}: must be > 0")
+    if args.dt <= 0 or args.dt > args.duration:
+        raise ValueError(f"--dt {args.dt:g}: must be > 0 and no longer than the duration")
+    window = 0.3 * args.duration if args.window is None else args.window
+    if not 0 < window <= args.duration:
+        raise ValueError(f"--window {window:g}: must be > 0 and <= --duration {args.duration:g}")
+
+    start = time.perf_counter()
+    model = build_model(ModelConfig(coupling=args.coupling))
+    result = Simulator(model, dt=args.dt).run(params, args.duration,
+                                             metadata={"preset": args.preset})
+    wall = time.perf_counter() - start
+    metrics = compute_metrics(result, window_start=args.duration - window,
+                              stick_threshold=args.stick_threshold).as_dict()
+    saved = str(result.save(args.out)) if args.out else None
+
+    summary = {key: metrics.get(key) for key in METRIC_KEYS}
+    summary.update({k: v for k, v in metrics.items() if k not in summary})
+    summary["wall_time_s"] = wall
+    if args.json:
+        print_json(summary)
+        return 0
+    op = params.operating
+    print(f"stickslip simulate: {model.name}, WOB {op.wob / 1e3:g} kN, top drive {op.surface_speed:g} rad/s, "
+          f"{args.duration:g} s from rest, metrics over the last {window:g} s")
+    for key, value in summary.items():
+        print(f"  {key:<28} {_fmt(value)}")
+    if saved:
+        print(f"  trajectory saved to {saved} (+ .json)")
+    return 0
+
+
+def _fmt(value) -> str:
+    if value is None:
+        return "-"
+    if isinstance(value, float):
+        return f"{value:.6g}"
+    return str(value)
