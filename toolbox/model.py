@@ -81,6 +81,9 @@ class ModelConfig:
         Hydraulic torsional oscillator: ``pulses`` resolves each impact (phase state,
         needs ``bit_dof``); ``averaged`` replaces the bit-rock law by its average over the
         impact-induced dither (toolbox/averaged.py).  Both add the input ``flow`` [m^3/s].
+    disturbance_input : bool
+        Add the input ``bit_torque_disturbance`` [N m], an external torque on the bit (positive
+        in the drilling direction): e.g. an oscillator torque for frequency responses.
     """
 
     coupling: str = "two-way"
@@ -89,6 +92,7 @@ class ModelConfig:
     top_drive: str = "speed"
     bit_dof: bool = False
     oscillator: str = "off"
+    disturbance_input: bool = False
 
     def __post_init__(self) -> None:
         from .bitrock import BIT_ROCK_LAWS
@@ -207,6 +211,8 @@ class SymbolicModel:
                 values.append(params["surface_speed"])
             elif name == "flow":
                 values.append(params.get("flow_rate", 0.0))
+            elif name == "bit_torque_disturbance":
+                values.append(0.0)
             elif name == "motor_torque":
                 values.append(float(bit_rock_torque(self.config.bit_rock, float(params["surface_speed"]), params)))
             else:  # pragma: no cover - every input above has a default
@@ -309,6 +315,7 @@ def build_model(config: ModelConfig | None = None, parameter_names: tuple[str, .
 
     # --- bit below the tool, and the oscillator -----------------------------------------------
     flow = add_input("flow", "m^3/s") if config.oscillator != "off" else None
+    disturbance = add_input("bit_torque_disturbance", "N m") if config.disturbance_input else ca.SX(0)
     if config.bit_dof:
         tool_twist = state("tool_twist", "rad")
         bit_speed = state("bit_speed", "rad/s")
@@ -332,7 +339,7 @@ def build_model(config: ModelConfig | None = None, parameter_names: tuple[str, .
 
     surface_torque = element_torque[0]
     # Load on the BHA node from below: the tool link (with the oscillator's reaction), or the bit itself.
-    bha_load = (tool_torque + osc_torque) if config.bit_dof else T_bit
+    bha_load = (tool_torque + osc_torque) if config.bit_dof else T_bit - disturbance
 
     # --- lateral BHA ---------------------------------------------------------------------------
     T_lat = ca.SX(0)
@@ -371,7 +378,7 @@ def build_model(config: ModelConfig | None = None, parameter_names: tuple[str, .
     for j in range(N - 1):
         set_rhs(speeds[j], (element_torque[j] - element_torque[j + 1]) / node_inertia[j])
     if config.bit_dof:
-        set_rhs(bit_speed, (tool_torque + osc_torque - T_bit) / P["bit_inertia"])
+        set_rhs(bit_speed, (tool_torque + osc_torque - T_bit + disturbance) / P["bit_inertia"])
 
     if config.lateral:
         g_x = P["gravity"] * ca.sin(P["inclination"])
@@ -429,6 +436,7 @@ def build_model(config: ModelConfig | None = None, parameter_names: tuple[str, .
         None if N == 1 else f"N{N}",
         None if config.top_drive == "speed" else f"td-{config.top_drive}",
         "bit" if config.bit_dof else None,
+        "dist" if config.disturbance_input else None,
         None if config.oscillator == "off" else f"osc-{config.oscillator}"]))
     return SymbolicModel(
         name=label,
