@@ -106,7 +106,8 @@ class Metrics:
         if parameters are missing or ``k <= 0``.
     rolling_frequency_hz : float or None
         Eq. 14, ``-R_co phi' / r_c / (2 pi)`` [Hz] with the window's mean bit
-        speed and ``R_co = D_co / 2``; ``None`` if parameters are missing.
+        speed (the mean ``bha_speed`` if the run has a separate bit degree of
+        freedom) and ``R_co = D_co / 2``; ``None`` if parameters are missing.
     """
 
     window_start: float
@@ -424,7 +425,9 @@ def compute_metrics(result, window_start: float | None = None, stick_threshold: 
             contact = float(np.mean(r >= _param(params, "radial_clearance")))
 
     f13 = lateral_natural_frequency_hz(params, w_mean) if _has_params(params, _EQ13_NAMES) else None
-    f14 = rolling_frequency_hz(params, w_mean) if _has_params(params, _EQ14_NAMES) else None
+    # Eq. 14 rolls the BHA: with a separate bit degree of freedom, use the BHA's speed.
+    rolling_speed = float(np.mean(np.asarray(result["bha_speed"], float)[mask])) if result.has("bha_speed") else w_mean
+    f14 = rolling_frequency_hz(params, rolling_speed) if _has_params(params, _EQ14_NAMES) else None
 
     return Metrics(
         window_start=w0, window_end=w1, ssi=ssi, ssi_peak_to_mean=ssi_pm,
