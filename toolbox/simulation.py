@@ -27,7 +27,7 @@ from .parameters import PlantParameters
 
 __all__ = ["IntegrationError", "SimulationResult", "Simulator", "simulate"]
 
-SOLVERS = ("cvodes", "idas")
+SOLVERS = ("cvodes", "idas", "rk4")
 
 
 class IntegrationError(RuntimeError):
@@ -162,8 +162,12 @@ class Simulator:
     model : SymbolicModel
     dt : float
         Output step [s]; inputs are held constant over each step.
-    solver : {"cvodes", "idas"}
-        SUNDIALS BDF integrators (the coupled model is stiff; see README, "Simulation").
+    solver : {"cvodes", "idas", "rk4"}
+        ``cvodes``/``idas``: SUNDIALS variable-step BDF (the coupled model is stiff: use these).
+        ``rk4``: classical fixed-step Runge-Kutta, ``substeps`` steps per output step, unrolled
+        and accumulated with ``mapaccum`` (JIT-compiled with ``jit=True``).  Only for
+        non-stiff models (torsion alone): it is explicit, and on the coupled model's wall
+        friction (~1e5 1/s) it would need steps of ~1e-5 s.
     rtol, atol : float
         Integrator tolerances.  ``atol`` applies to all states (twist in rad,
         speeds in rad/s and m/s, positions in m): 1e-10 resolves positions of
@@ -174,11 +178,15 @@ class Simulator:
         SUNDIALS step limit per chunk.
     jit : bool
         Compile the right-hand side and its Jacobian with the system C compiler (needs gcc;
-        ~0.2 s once per simulator).  `stickslip bench simulate` measures what it gains.
+        ~0.2 s once per simulator for cvodes, ~1 s for rk4).  `stickslip bench simulate`
+        measures what it gains.
+    substeps : int
+        RK4 steps per output step (``rk4`` only).
     """
 
     def __init__(self, model: SymbolicModel, dt: float = 1e-3, solver: str = "cvodes", rtol: float = 1e-7,
-                 atol: float = 1e-10, chunk: float = 10.0, max_steps: int = 1_000_000, jit: bool = False):
+                 atol: float = 1e-10, chunk: float = 10.0, max_steps: int = 1_000_000, jit: bool = False,
+                 substeps: int = 1):
         if solver not in SOLVERS:
             raise ValueError(f"solver = {solver!r}: must be one of {', '.join(SOLVERS)}")
         if not (np.isfinite(dt) and dt > 0):
@@ -195,8 +203,16 @@ class Simulator:
         if jit:
             opts.update({"jit": True, "compiler": "shell", "jit_options": {"flags": ["-O2"]}})
         self._opts = opts
-        self._integrator = ca.integrator("plant", solver, dae, 0.0, grid, opts)
-        self._one_step = ca.integrator("plant_step", solver, dae, 0.0, self.dt, opts)
+        if solver == "rk4":
+            if not (isinstance(substeps, int) and substeps >= 1):
+                raise ValueError(f"substeps = {substeps!r}: must be an integer >= 1")
+            self._one_step = _rk4_step(model, self.dt, substeps)
+            fopts = {"jit": True, "compiler": "shell", "jit_options": {"flags": ["-O2"]}} if jit else {}
+            self._integrator = _RK4Chunk(self._one_step.mapaccum("plant", steps, fopts), steps)
+        else:
+            self._integrator = ca.integrator("plant", solver, dae, 0.0, grid, opts)
+            self._one_step = ca.integrator("plant_step", solver, dae, 0.0, self.dt, opts)
+        self.substeps = substeps
 
     def make_step(self, x: np.ndarray, u: np.ndarray, p: np.ndarray) -> np.ndarray:
         """Advance one output step ``dt`` from state ``x`` with input ``u`` held; returns the new state."""
@@ -287,7 +303,9 @@ class Simulator:
     def _partial(self, m: int) -> ca.Function:
         key = ("partial", m)
         cache = self.__dict__.setdefault("_partials", {})
-        if key not in cache:
+        if key not in cache and self.solver == "rk4":
+            cache[key] = _RK4Chunk(self._one_step.mapaccum("plant_tail", m), m)
+        elif key not in cache:
             dae = {"x": self.model.x, "u": self.model.u, "p": self.model.p, "ode": self.model.rhs}
             grid = self.dt * np.arange(1, m + 1)
             cache[key] = ca.integrator("plant_tail", self.solver, dae, 0.0, grid, self._opts)
@@ -320,6 +338,34 @@ class Simulator:
         # A Function called on n columns evaluates column-wise; p broadcasts (one column).
         Y = self.model.output_function()(X.T, U.T, pvec[:, None])
         return np.asarray(Y).reshape(self.model.ny, -1).T
+
+
+def _rk4_step(model: SymbolicModel, dt: float, substeps: int) -> ca.Function:
+    """One output step of ``substeps`` classical RK4 steps: (x, u, p) -> x_next."""
+    f = model.ode_function()
+    x, u, p = ca.SX.sym("x", model.nx), ca.SX.sym("u", model.nu), ca.SX.sym("p", model.p.numel())
+    h = dt / substeps
+    xk = x
+    for _ in range(substeps):
+        k1 = f(xk, u, p)
+        k2 = f(xk + 0.5 * h * k1, u, p)
+        k3 = f(xk + 0.5 * h * k2, u, p)
+        k4 = f(xk + h * k3, u, p)
+        xk = xk + h / 6.0 * (k1 + 2 * k2 + 2 * k3 + k4)
+    return ca.Function("rk4_step", [x, u, p], [xk], ["x0", "u", "p"], ["xf"])
+
+
+class _RK4Chunk:
+    """Gives a mapaccum'ed RK4 step the call signature and stats of a CasADi integrator."""
+
+    def __init__(self, accumulated: ca.Function, steps: int):
+        self._f, self._steps = accumulated, steps
+
+    def __call__(self, x0, u, p):
+        return {"xf": self._f(x0, u, p)}
+
+    def stats(self) -> dict:
+        return {"nsteps": self._steps}
 
 
 def _first_line(err: Exception) -> str:
