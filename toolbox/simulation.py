@@ -204,6 +204,11 @@ class Simulator:
             opts.update({"jit": True, "compiler": "shell", "jit_options": {"flags": ["-O2"]}})
         self._opts = opts
         if solver == "rk4":
+            if model.config.lateral or model.config.bit_dof:
+                raise ValueError(
+                    f"solver = 'rk4' is for non-stiff models; {model.name} has wall friction or a stiff tool link "
+                    "(rates ~1e4-1e5 1/s) on which an explicit scheme stays bounded but settles on wrong "
+                    "micro-slip: use cvodes")
             if not (isinstance(substeps, int) and substeps >= 1):
                 raise ValueError(f"substeps = {substeps!r}: must be an integer >= 1")
             self._one_step = _rk4_step(model, self.dt, substeps)
@@ -268,15 +273,16 @@ class Simulator:
         counters: dict[str, float] = {}
         start = _time.perf_counter()
         k = 0
+        # BDF methods carry a history of past steps: restart them wherever the input jumps
+        # (a fresh integrator call), so a step change of speed or flow costs accuracy nowhere.
+        changes = np.flatnonzero(np.any(U[1:] != U[:-1], axis=1)) + 1 if self.solver != "rk4" else np.array([], int)
+        boundaries = np.append(changes, n_steps)
         while k < n_steps:
-            m = min(self.steps_per_chunk, n_steps - k)
-            u_chunk = np.zeros((model.nu, self.steps_per_chunk))
-            u_chunk[:, :m] = U[k:k + m].T
-            if m < self.steps_per_chunk:
-                u_chunk[:, m:] = U[k + m - 1][:, None]
+            next_change = int(boundaries[np.searchsorted(boundaries, k, side="right")])
+            m = min(self.steps_per_chunk, n_steps - k, next_change - k)
+            integrator = self._integrator if m == self.steps_per_chunk else self._partial(m)
             try:
-                res = self._integrator(x0=X[k], u=u_chunk, p=pvec) if m == self.steps_per_chunk else \
-                    self._partial(m)(x0=X[k], u=u_chunk[:, :m], p=pvec)
+                res = integrator(x0=X[k], u=U[k:k + m].T, p=pvec)
             except RuntimeError as err:
                 raise IntegrationError(_first_line(err), float(t[k]), X[k], model.state_names) from err
             xf = np.asarray(res["xf"]).T[:m]
@@ -284,7 +290,7 @@ class Simulator:
                 bad = int(np.argmax(~np.all(np.isfinite(xf), axis=1)))
                 raise IntegrationError("non-finite state", float(t[k + bad]), X[k + bad], model.state_names)
             X[k + 1:k + 1 + m] = xf
-            stats = (self._integrator if m == self.steps_per_chunk else self._partial(m)).stats()
+            stats = integrator.stats()
             for key in ("nsteps", "nfevals", "nlinsetups", "netfails", "nniters", "nncfails"):
                 if key in stats:
                     counters[key] = counters.get(key, 0) + stats[key]
