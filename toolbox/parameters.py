@@ -99,8 +99,17 @@ class DrillStringParameters(_Validated):
     bha_inertia: float = _p("kg m^2", "seeds README geometry: 171.3 m HWDP + 294.9 m collars, rho = 7800",
                             "inertia of the torsionally rigid BHA (used when the pipe is split into N > 1 elements)",
                             default=233.38)
+    rayleigh_inertia: float = _p("1/s", "seeds README: c_t = 0.35 I_m + 0.06 k_t",
+                                 "mass-proportional Rayleigh coefficient (N > 1 string elements)",
+                                 default=0.35, nonnegative=True)
+    rayleigh_stiffness: float = _p("s", "seeds README: c_t = 0.35 I_m + 0.06 k_t",
+                                   "stiffness-proportional Rayleigh coefficient (N > 1 string elements)",
+                                   default=0.06, nonnegative=True)
 
     def _check(self) -> None:
+        if self.rayleigh_inertia == 0 and self.rayleigh_stiffness == 0:
+            raise ParameterError("rayleigh_inertia = rayleigh_stiffness = 0: at least one must be > 0 "
+                                 "(they split torsional_damping among the string elements)")
         if self.bha_inertia >= self.string_inertia:
             raise ParameterError(f"bha_inertia = {self.bha_inertia:g} kg m^2: must be < string_inertia "
                                  f"= {self.string_inertia:g} kg m^2 (I_m = I_BHA + I_pipe/3)")
