@@ -148,7 +148,9 @@ def _figures(plant, soft: ControllerResult, stiff: ControllerResult, out: Path) 
     matplotlib.use("Agg", force=False)
     import matplotlib.pyplot as plt
     P = plant.select(["motor_torque"], ["top_drive_speed"]).sys
-    loops = [r.tuning.transfer_function() * P for r in (soft, stiff)]
+    # Named loops, so python-control's margin titles say which controller they belong to.
+    loops = [control.ss(r.tuning.transfer_function() * P, name=("SoftSpeed-like" if r is soft else "stiff PI"))
+             for r in (soft, stiff)]
     labels = [f"{r.tuning.name}: kp={r.tuning.kp:.4g}, ki={r.tuning.ki:.4g}" for r in (soft, stiff)]
     omega = np.logspace(-2, 2.5, 1000)
     files = []

@@ -175,7 +175,7 @@ class Simulator:
     chunk : float
         Length [s] of one integrator call; the error report resolves to a chunk.
     max_steps : int
-        SUNDIALS step limit per chunk.
+        CVODES step limit between two output times (per output step ``dt``).
     jit : bool
         Compile the right-hand side and its Jacobian with the system C compiler (needs gcc;
         ~0.2 s once per simulator for cvodes, ~1 s for rk4).  `stickslip bench simulate`
@@ -219,12 +219,15 @@ class Simulator:
             self._one_step = ca.integrator("plant_step", solver, dae, 0.0, self.dt, opts)
         self.substeps = substeps
 
-    def make_step(self, x: np.ndarray, u: np.ndarray, p: np.ndarray) -> np.ndarray:
-        """Advance one output step ``dt`` from state ``x`` with input ``u`` held; returns the new state."""
+    def make_step(self, x: np.ndarray, u: np.ndarray, p: np.ndarray, t: float = 0.0) -> np.ndarray:
+        """Advance one output step ``dt`` from state ``x`` with input ``u`` held; returns the new state.
+
+        ``t`` [s] is only used to say where a failure happened.
+        """
         try:
             res = self._one_step(x0=x, u=u, p=p)
         except RuntimeError as err:
-            raise IntegrationError(str(err).splitlines()[0], 0.0, np.asarray(x, float),
+            raise IntegrationError(_last_line(err), float(t), np.asarray(x, float),
                                    self.model.state_names) from err
         return np.asarray(res["xf"]).ravel()
 
@@ -284,7 +287,7 @@ class Simulator:
             try:
                 res = integrator(x0=X[k], u=U[k:k + m].T, p=pvec)
             except RuntimeError as err:
-                raise IntegrationError(_first_line(err), float(t[k]), X[k], model.state_names) from err
+                raise IntegrationError(_last_line(err), float(t[k]), X[k], model.state_names) from err
             xf = np.asarray(res["xf"]).T[:m]
             if not np.all(np.isfinite(xf)):
                 bad = int(np.argmax(~np.all(np.isfinite(xf), axis=1)))
@@ -374,7 +377,8 @@ class _RK4Chunk:
         return {"nsteps": self._steps}
 
 
-def _first_line(err: Exception) -> str:
+def _last_line(err: Exception) -> str:
+    """The innermost (last non-empty) line of a CasADi error: the solver's own message."""
     lines = [ln for ln in str(err).splitlines() if ln.strip()]
     return lines[-1] if lines else type(err).__name__
 
