@@ -25,9 +25,19 @@ import numpy as np
 from .model import SymbolicModel
 from .parameters import PlantParameters
 
-__all__ = ["IntegrationError", "SimulationResult", "Simulator", "simulate"]
+__all__ = ["IntegrationError", "SimulationResult", "Simulator", "simulate", "jit_options"]
 
 SOLVERS = ("cvodes", "idas", "rk4")
+
+
+def jit_options() -> dict:
+    """CasADi options that JIT-compile a Function with the system C compiler.
+
+    The compiler's scratch files go to the system temporary directory, not the working one.
+    """
+    import tempfile
+    return {"jit": True, "compiler": "shell",
+            "jit_options": {"flags": ["-O2"], "directory": tempfile.gettempdir() + "/"}}
 
 
 class IntegrationError(RuntimeError):
@@ -201,7 +211,7 @@ class Simulator:
         grid = self.dt * np.arange(1, steps + 1)
         opts = {"reltol": rtol, "abstol": atol, "max_num_steps": max_steps}
         if jit:
-            opts.update({"jit": True, "compiler": "shell", "jit_options": {"flags": ["-O2"]}})
+            opts.update(jit_options())
         self._opts = opts
         if solver == "rk4":
             if model.config.lateral or model.config.bit_dof:
@@ -212,7 +222,7 @@ class Simulator:
             if not (isinstance(substeps, int) and substeps >= 1):
                 raise ValueError(f"substeps = {substeps!r}: must be an integer >= 1")
             self._one_step = _rk4_step(model, self.dt, substeps)
-            fopts = {"jit": True, "compiler": "shell", "jit_options": {"flags": ["-O2"]}} if jit else {}
+            fopts = jit_options() if jit else {}
             self._integrator = _RK4Chunk(self._one_step.mapaccum("plant", steps, fopts), steps)
         else:
             self._integrator = ca.integrator("plant", solver, dae, 0.0, grid, opts)
