@@ -20,7 +20,6 @@ Outputs in DIR: ``loop_bode.png``, ``loop_nyquist.png``, ``time_traces.png``,
 from __future__ import annotations
 
 import json
-import math
 from dataclasses import dataclass, field
 from pathlib import Path
 

@@ -4,7 +4,7 @@ import numpy as np
 import pytest
 
 from controllers.speed_control import (characteristic_impedance, closed_loop_poles, first_torsional_mode,
-                                       softspeed_tuning, stiff_pi, torque_plant)
+                                       softspeed_tuning, torque_plant)
 from studies.classical_design import run_classical_design
 from toolbox.linearize import linearize
 from toolbox.model import ModelConfig

@@ -7,7 +7,7 @@ import numpy as np
 import pytest
 
 from toolbox.describing_function import equivalent_damping, estimate_limit_cycle, simulated_limit_cycle
-from toolbox.frequency import (PATHS, bode_figure, frequency_response, loop_margins, nyquist_figure, plant_path,
+from toolbox.frequency import (bode_figure, frequency_response, loop_margins, nyquist_figure, plant_path,
                                poles_damping)
 from toolbox.linearize import bit_torque_slope
 from toolbox.parameters import seed001

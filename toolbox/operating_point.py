@@ -301,7 +301,6 @@ def solve_equilibrium(model: SymbolicModel, P: dict, p: np.ndarray, *, tol: floa
 
     # --- unknowns: non-cyclic states (+ motor torque for a torque-driven top drive) -------------
     names = model.state_names
-    cyclic = tuple(n for n in names if n in CYCLIC_STATES)
     free_idx = [i for i, n in enumerate(names) if n not in CYCLIC_STATES]
     u_fixed = np.zeros(model.nu)
     unknown_input = None

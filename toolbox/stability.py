@@ -25,7 +25,6 @@ the imaginary axis for every operating point (see :mod:`toolbox.linearize`).
 from __future__ import annotations
 
 import json
-import math
 import time
 from dataclasses import dataclass, field
 from pathlib import Path

@@ -30,7 +30,7 @@ def run(args) -> int:
         print_json(report)
     else:
         print(bench_simulate.format_report(report))
-        for name, text in extra.get("_text", {}).items():
+        for text in extra.get("_text", {}).values():
             print()
             print(text)
     extra.pop("_text", None)
