@@ -7,7 +7,10 @@
   ``T = W b0 [s_k + (s_s - s_k) exp(-|w|/w_s)] tanh(w / w_reg)``.  ``w_reg`` is a small
   regularisation speed (default 0.01 rad/s): below the static torque the bit is held
   (speeds of order w_reg), above it the bit breaks free.  The defaults match the
-  Tucker-Wang peak (~2.5 W b0) and its drilling level at 12.57 rad/s (~1.1 W b0).
+  Tucker-Wang peak (~2.5 W b0), its drilling level at 12.57 rad/s (~1.1 W b0) and its fall
+  (decay speed w_s = 3 rad/s); the steepest fall is 1.4 W b0 / w_s = 0.47 W b0 (2.4 kN m s/rad
+  at 220 kN), gentler than Tucker-Wang's 0.76 W b0.  Near zero the slope is
+  s_s W b0 / w_reg (1.3e6 N m s/rad at 220 kN): stiff, which the BDF integrators handle.
 """
 
 from __future__ import annotations

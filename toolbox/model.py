@@ -69,8 +69,9 @@ class ModelConfig:
         Bit-rock law (toolbox/bitrock.py).
     string_elements : int
         ``1``: the paper's pendulum (inertia I_m = I_BHA + I_pipe/3, spring k_t).
-        ``N > 1``: the pipe lumped into N springs ``N k_t`` with relative dampers ``N c_t``
-        and N nodes of inertia ``I_pipe/N`` (the bottom node ``I_pipe/(2N) + I_BHA``).
+        ``N > 1``: the pipe lumped into N springs ``N k_t`` and N nodes of inertia ``I_pipe/N``
+        (the bottom node ``I_pipe/(2N) + I_BHA``), with Rayleigh damping ``a M + b K``
+        (``rayleigh_inertia``, ``rayleigh_stiffness``) scaled to ``torsional_damping``.
     top_drive : {"speed", "torque", "speed-loop"}
         ``speed``: ideal speed source, input ``top_drive_speed`` (the paper).  ``torque``:
         top-drive inertia driven by input ``motor_torque`` (saturated at the limit).
@@ -283,7 +284,6 @@ def build_model(config: ModelConfig | None = None, parameter_names: tuple[str, .
 
     N = config.string_elements
     k_e = N * P["torsional_stiffness"]
-    c_e = N * P["torsional_damping"]
 
     # --- top drive --------------------------------------------------------------------------
     if config.top_drive == "speed":
@@ -303,14 +303,24 @@ def build_model(config: ModelConfig | None = None, parameter_names: tuple[str, .
         else:
             speeds.append(state(f"pipe_speed_{j}", "rad/s"))
     node_speed = [omega_td] + speeds
-    element_torque = [k_e * twists[j] + c_e * (node_speed[j] - node_speed[j + 1]) for j in range(N)]
-    for j in range(N):
-        set_rhs(twists[j], node_speed[j] - node_speed[j + 1])
     if N == 1:
         node_inertia = [P["string_inertia"]]
+        c_e = P["torsional_damping"]
+        frame_damping = [ca.SX(0)]
     else:
         I_p = 3.0 * (P["string_inertia"] - P["bha_inertia"])
         node_inertia = [I_p / N] * (N - 1) + [I_p / (2 * N) + P["bha_inertia"]]
+        # Rayleigh damping C = a M + b K, the split behind c_t = 0.35 I_m + 0.06 k_t, scaled so
+        # that it follows `torsional_damping`: relative dampers b k_e across each element and
+        # dampers a J_j from each node to the top-drive frame (like c_t (phi' - Omega) for N = 1).
+        # All-relative dampers N c_t would over-damp every mode above the first.
+        a, b = P["rayleigh_inertia"], P["rayleigh_stiffness"]
+        scale = P["torsional_damping"] / (a * P["string_inertia"] + b * P["torsional_stiffness"])
+        c_e = scale * b * k_e
+        frame_damping = [scale * a * node_inertia[j] * (omega_td - speeds[j]) for j in range(N)]
+    element_torque = [k_e * twists[j] + c_e * (node_speed[j] - node_speed[j + 1]) for j in range(N)]
+    for j in range(N):
+        set_rhs(twists[j], node_speed[j] - node_speed[j + 1])
     bha_speed = speeds[-1]
 
     # --- bit below the tool, and the oscillator -----------------------------------------------
@@ -325,10 +335,14 @@ def build_model(config: ModelConfig | None = None, parameter_names: tuple[str, .
         bit_speed = bha_speed
         tool_torque = None
     if config.oscillator == "pulses":
+        from .averaged import effective_flow
         from .oscillator import impact_frequency_expr, impact_torque_expr
+        # The tool's closure is singular at q = 0: below 0.1 L/s its torque fades to zero
+        # (toolbox/averaged.py, OSCILLATOR_MIN_FLOW).  Impacts: +T on the bit, -T on the BHA.
+        q_eff, gate = effective_flow(flow)
         phase = state("oscillator_phase", "cycles")
-        set_rhs(phase, impact_frequency_expr(oscillator_tool, flow))
-        osc_torque = impact_torque_expr(oscillator_tool, phase, flow)
+        set_rhs(phase, impact_frequency_expr(oscillator_tool, q_eff))
+        osc_torque = gate * impact_torque_expr(oscillator_tool, phase, q_eff)
     else:
         osc_torque = ca.SX(0)
     if config.oscillator == "averaged":
@@ -337,7 +351,8 @@ def build_model(config: ModelConfig | None = None, parameter_names: tuple[str, .
     else:
         T_bit = bit_rock_torque(config.bit_rock, bit_speed, P)
 
-    surface_torque = element_torque[0]
+    # String torque at the surface: the top element plus the frame dampers' reaction (N > 1).
+    surface_torque = element_torque[0] + (sum(frame_damping[1:], frame_damping[0]) if N > 1 else 0)
     # Load on the BHA node from below: the tool link (with the oscillator's reaction), or the bit itself.
     bha_load = (tool_torque + osc_torque) if config.bit_dof else T_bit - disturbance
 
@@ -373,10 +388,10 @@ def build_model(config: ModelConfig | None = None, parameter_names: tuple[str, .
                      - F_fat * (R_co - e * cos_rel))
         if config.coupling == "two-way":
             T_lat = T_lat_eq9
-    bha_accel = (element_torque[-1] - bha_load + T_lat) / node_inertia[-1]
+    bha_accel = (element_torque[-1] + frame_damping[-1] - bha_load + T_lat) / node_inertia[-1]
     set_rhs(bha_speed, bha_accel)
     for j in range(N - 1):
-        set_rhs(speeds[j], (element_torque[j] - element_torque[j + 1]) / node_inertia[j])
+        set_rhs(speeds[j], (element_torque[j] - element_torque[j + 1] + frame_damping[j]) / node_inertia[j])
     if config.bit_dof:
         set_rhs(bit_speed, (tool_torque + osc_torque - T_bit + disturbance) / P["bit_inertia"])
 

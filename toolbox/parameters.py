@@ -165,14 +165,21 @@ class BitRockParameters(_Validated):
     b2: float = _p("s/rad", _T1, "velocity-weakening gain b2", nonnegative=True)
     b3: float = _p("s^2/rad^2", _T1, "velocity-weakening decay b3", nonnegative=True)
     # Stribeck-type law with static friction (alternative to Tucker-Wang; toolbox/bitrock.py).
-    # Defaults match Tucker-Wang at 220 kN: peak ~2.5 W b0 near rest, ~1.1 W b0 when drilling.
+    # Defaults match Tucker-Wang at 220 kN: peak ~2.5 W b0 near rest, ~1.1 W b0 when drilling, and
+    # a fall over ~3 rad/s like Tucker-Wang's (docs/oscillator-in-plant.md).
     stribeck_static: float = _p("-", "this toolbox (matches the Tucker-Wang peak)",
                                 "Stribeck static torque ratio: T_static = W_ob b0 stribeck_static", default=2.5)
     stribeck_kinetic: float = _p("-", "this toolbox (matches Tucker-Wang at 12.57 rad/s)",
                                  "Stribeck kinetic torque ratio at high speed", default=1.1, nonnegative=True)
-    stribeck_velocity: float = _p("rad/s", "this toolbox", "Stribeck decay speed of static to kinetic friction",
-                                  default=1.0)
-    stribeck_regularisation: float = _p("rad/s", "this toolbox", "tanh regularisation speed of the Stribeck "
+    stribeck_velocity: float = _p("rad/s", "this toolbox: 3 rad/s follows Tucker-Wang's fall (9.6 vs 9.2 kN m at "
+                                  "2 rad/s, 5.89 vs 5.91 at 12.57, 220 kN) and reproduces the foundation's "
+                                  "torsional cases (stick-slip at 220 kN @ 12.57, period 8.19 s; none at 160 kN @ "
+                                  "10.47); with 1 rad/s the law flattens by 3 rad/s and no case stick-slips",
+                                  "Stribeck decay speed of static to kinetic friction", default=3.0)
+    stribeck_regularisation: float = _p("rad/s", "this toolbox: 0.01 rad/s, 1/50 of Tucker-Wang's 1/b1, so the "
+                                        "bit is held (creeps < 0.01 rad/s) below the static torque; the "
+                                        "near-zero slope 2.5 W b0 / 0.01 is stiff (BDF handles it)",
+                                        "tanh regularisation speed of the Stribeck "
                                         "law's sign function (small: near-static friction)", default=0.01)
 
 
@@ -208,11 +215,17 @@ class TopDriveParameters(_Validated):
 class BitToolParameters(_Validated):
     """Bit + bit sub below the oscillator, linked to the BHA by the tool's torsional spring."""
 
-    bit_inertia: float = _p("kg m^2", "this toolbox (bit + bit sub, order of seed 000 Eq. 39's J_d)",
+    bit_inertia: float = _p("kg m^2", "seed 000 Eq. 39 J_d = m (R^2 + r^2)/2: a 1 m bit sub 0.171/0.071 m "
+                            "(0.63 kg m^2) + an 8.5 in bit (~0.3 kg m^2)",
                             "inertia of the bit and bit sub below the tool", default=1.0)
-    tool_stiffness: float = _p("N m/rad", "this toolbox (order of seed 000 Eq. 39's K_d)",
+    tool_stiffness: float = _p("N m/rad", "seed 000 Eq. 39 K_d = pi G D^4 (1 - alpha^4)/(32 l): 0.171/0.071 m "
+                               "tool body, G = 82.6 GPa, l ~ 6.7 m",
                                "torsional stiffness of the tool between BHA and bit", default=1e6)
-    tool_damping: float = _p("N m s/rad", "this toolbox: > |dT_bit/dphi'| (~4000) keeps the bit mode stable",
+    tool_damping: float = _p("N m s/rad", "this toolbox (docs/oscillator-in-plant.md): must exceed the bit-rock "
+                             "law's steepest fall, 0.76 W b0 (Tucker-Wang) / 0.46 W b0 (Stribeck) = 4.0 / 2.4 "
+                             "kN m s/rad at 220 kN, or the bit stick-slips at ~160 Hz by itself; 1e4 keeps the "
+                             "foundation's results (bit mode stable up to 550 / 920 kN); set ~50 for the light "
+                             "damping of a steel link and that high-frequency mode",
                              "torsional damping of the tool link", default=1e4, nonnegative=True)
 
 

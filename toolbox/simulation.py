@@ -25,7 +25,7 @@ import numpy as np
 from .model import SymbolicModel
 from .parameters import PlantParameters
 
-__all__ = ["IntegrationError", "SimulationResult", "Simulator", "simulate", "jit_options"]
+__all__ = ["IntegrationError", "SimulationResult", "Simulator", "simulate", "simulator_for", "jit_options"]
 
 SOLVERS = ("cvodes", "idas", "rk4")
 
@@ -192,13 +192,23 @@ class Simulator:
         measures what it gains.
     substeps : int
         RK4 steps per output step (``rk4`` only).
+    allow_stepping_over_pulses : bool
+        A pulse-resolved oscillator model (``oscillator="pulses"``) has 0.1 ms impacts that a
+        variable-step BDF steps straight over, silently losing them: such models are refused
+        unless this is set (to demonstrate the effect).  Use
+        :class:`toolbox.averaged.PulseSimulator`, or :func:`simulator_for`, which picks it.
     """
+
+    _resolves_pulses = False  # PulseSimulator sets this
 
     def __init__(self, model: SymbolicModel, dt: float = 1e-3, solver: str = "cvodes", rtol: float = 1e-7,
                  atol: float = 1e-10, chunk: float = 10.0, max_steps: int = 1_000_000, jit: bool = False,
-                 substeps: int = 1):
+                 substeps: int = 1, allow_stepping_over_pulses: bool = False):
         if solver not in SOLVERS:
             raise ValueError(f"solver = {solver!r}: must be one of {', '.join(SOLVERS)}")
+        if "oscillator_phase" in model.state_names and not (self._resolves_pulses or allow_stepping_over_pulses):
+            raise ValueError(f"{model.name} resolves each oscillator impact (0.1 ms pulses) and a plain Simulator "
+                             "steps over them: use toolbox.averaged.PulseSimulator (or simulator_for(model))")
         if not (np.isfinite(dt) and dt > 0):
             raise ValueError(f"dt = {dt!r} s: must be finite and > 0")
         if not (rtol > 0 and atol > 0):
@@ -391,6 +401,15 @@ def _last_line(err: Exception) -> str:
     """The innermost (last non-empty) line of a CasADi error: the solver's own message."""
     lines = [ln for ln in str(err).splitlines() if ln.strip()]
     return lines[-1] if lines else type(err).__name__
+
+
+def simulator_for(model: SymbolicModel, oscillator_tool=None, **kwargs) -> "Simulator":
+    """The right simulator for ``model``: :class:`~toolbox.averaged.PulseSimulator` when it
+    resolves oscillator impacts, :class:`Simulator` otherwise.  ``kwargs`` go to the constructor."""
+    if "oscillator_phase" in model.state_names:
+        from .averaged import PulseSimulator
+        return PulseSimulator(model, tool=oscillator_tool, **kwargs)
+    return Simulator(model, **kwargs)
 
 
 def simulate(params: PlantParameters, coupling: str = "two-way", duration: float = 100.0, dt: float = 1e-3,

@@ -21,6 +21,19 @@ def register(sub) -> None:
                    help="bit speed below which the bit counts as stuck [rad/s] (0.1)")
     p.add_argument("--out", metavar="FILE", help="save the trajectory (FILE.npz + FILE.json)")
     p.add_argument("--json", action="store_true", help="print one JSON object")
+    # --- the oscillator in the plant (docs/oscillator-in-plant.md) ---
+    p.add_argument("--flow", type=finite_float, metavar="L_PER_S",
+                   help="mud flow through the torsional oscillator [L/s]; adds the bit below the tool and the "
+                        "oscillator (pulse-resolved unless --oscillator says otherwise)")
+    p.add_argument("--oscillator", choices=("off", "pulses", "averaged"),
+                   help="oscillator model: pulses (each impact resolved; default with --flow), averaged (the "
+                        "smooth averaged bit-rock law) or off")
+    p.add_argument("--tool-scale", type=finite_float, default=1.0, metavar="X",
+                   help="impulse scale of the oscillator (a bigger tool of the seed-000 design; 1)")
+    p.add_argument("--bit-rock", choices=("tucker-wang", "stribeck"), default="tucker-wang",
+                   help="bit-rock law (default: tucker-wang)")
+    p.add_argument("--bit-dof", action="store_true",
+                   help="add the bit + bit sub below the tool link (implied by --oscillator pulses)")
     p.set_defaults(func=run)
 
 
@@ -38,10 +51,32 @@ def run(args) -> int:
     if not 0 < window <= args.duration:
         raise ValueError(f"--window {window:g}: must be > 0 and <= --duration {args.duration:g}")
 
+    oscillator = getattr(args, "oscillator", None) or ("pulses" if getattr(args, "flow", None) is not None else "off")
+    flow_lps = getattr(args, "flow", None)
+    if oscillator != "off" and flow_lps is None:
+        raise ValueError(f"--oscillator {oscillator} needs --flow L_PER_S")
+    if flow_lps is not None:
+        if not 0 <= flow_lps <= 200:
+            raise ValueError(f"--flow {flow_lps:g} L/s: must lie in [0, 200] L/s")
+        params = params.replace(flow_rate=flow_lps * 1e-3)
+    if not getattr(args, "tool_scale", 1.0) > 0:
+        raise ValueError(f"--tool-scale {args.tool_scale:g}: must be > 0")
+    bit_dof = bool(getattr(args, "bit_dof", False)) or oscillator == "pulses"
+    config = ModelConfig(coupling=args.coupling, bit_rock=getattr(args, "bit_rock", "tucker-wang"),
+                         bit_dof=bit_dof, oscillator=oscillator)
+    tool = None
+    if oscillator != "off":
+        from .oscillator import make_tool
+        tool = make_tool("seed000", getattr(args, "tool_scale", 1.0))
+
     start = time.perf_counter()
-    model = build_model(ModelConfig(coupling=args.coupling))
-    result = Simulator(model, dt=args.dt).run(params, args.duration,
-                                             metadata={"preset": args.preset})
+    model = build_model(config, oscillator_tool=tool)
+    if oscillator == "pulses":
+        from toolbox.averaged import PulseSimulator
+        simulator = PulseSimulator(model, tool=tool, dt=args.dt)
+    else:
+        simulator = Simulator(model, dt=args.dt)
+    result = simulator.run(params, args.duration, metadata={"preset": args.preset})
     wall = time.perf_counter() - start
     metrics = compute_metrics(result, window_start=args.duration - window,
                               stick_threshold=args.stick_threshold).as_dict()
@@ -50,6 +85,18 @@ def run(args) -> int:
     summary = {key: metrics.get(key) for key in METRIC_KEYS}
     summary.update({k: v for k, v in metrics.items() if k not in summary})
     summary["wall_time_s"] = wall
+    if flow_lps is not None:
+        summary["flow_lps"] = float(flow_lps)
+    if oscillator == "pulses" and flow_lps:
+        # stick-slip of the slow motion: bit speed averaged over one oscillator cycle (the impacts'
+        # sub-millisecond dither is sampled at random phases by the output grid)
+        from studies.oscillator_only import slow_result
+        period = float(tool.train_terms(flow_lps * 1e-3)["period"])
+        slow = compute_metrics(slow_result(result, period), window_start=args.duration - window,
+                               stick_threshold=args.stick_threshold)
+        summary.update({"ssi_slow": slow.ssi, "stick_fraction_slow": slow.stick_fraction,
+                        "stick_fraction_creep_slow": slow.stick_fraction_creep,
+                        "min_bit_speed_slow": slow.min_bit_speed})
     if args.json:
         print_json(summary)
         return 0
