@@ -45,7 +45,7 @@ def test_dither_matches_direct_integration():
             return [x[1], (tau - c * x[1] - k * x[0]) / J]
         return rhs
 
-    impulses = np.tile(cycle.impulses, n_cycles := 3 + 1)
+    impulses = np.tile(cycle.impulses, 4)
 
     # piecewise: fine steps over each pulse, free steps between pulses; 3 cycles (decay k/c = 100 1/s)
     n = 3

@@ -1,7 +1,6 @@
 """The bit degree of freedom below the tool (issue 3): reduction to the foundation, internal torque
 pairs, and the high-frequency bit mode that light link damping lets through."""
 
-import casadi as ca
 import numpy as np
 import pytest
 

@@ -35,7 +35,7 @@ from dataclasses import dataclass, field
 import casadi as ca
 import numpy as np
 
-from .parameters import PlantParameters, tucker_wang_torque
+from .parameters import PlantParameters
 
 __all__ = ["COUPLINGS", "ModelConfig", "SymbolicModel", "build_model", "softplus"]
 

@@ -321,7 +321,7 @@ def solve_equilibrium(model: SymbolicModel, P: dict, p: np.ndarray, *, tol: floa
     zk = np.concatenate([x0[free_idx], [t_static] if unknown_input is not None else []])
     scaled = math.inf
     it = 0
-    for it in range(1, max_iter + 1):
+    for it in range(1, max_iter + 1):  # noqa: B007 - `it` reports the iteration count below
         gk, Jk = (np.asarray(v, float) for v in G(zk, *args))
         gk = gk.ravel()
         scale = np.maximum(np.linalg.norm(Jk, axis=1), 1e-300)
