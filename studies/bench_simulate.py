@@ -169,7 +169,8 @@ def format_report(report: dict) -> str:
                          f"integrator, {r['build_s']:.2f} s build)  error {r['max_bit_speed_error']:.1e} rad/s")
         for r in e.get("scipy", []):
             err = "failed" if r["max_bit_speed_error"] is None else f"{r['max_bit_speed_error']:.1e} rad/s"
-            lines.append(f"  scipy {r['method']:<6} rtol {r['rtol']:.0e}  over {e.get('speedup_vs_scipy', {}).get('horizon_s', report['duration_s']):g} s"
+            horizon = e.get("speedup_vs_scipy", {}).get("horizon_s", report["duration_s"])
+            lines.append(f"  scipy {r['method']:<6} rtol {r['rtol']:.0e}  over {horizon:g} s"
                          f" {r['wall_s']:8.3f} s  error {err}")
         s = e.get("speedup_vs_scipy")
         if s:

@@ -131,7 +131,8 @@ class OscillatorGeometry:
     valve_mass: float = _param(
         15.764, "kg", "paper 4.1 (m2); reporting only", "mass of the valve body (see hammer_fork_mass)")
     fork_inner_radius: float = _param(0.0325, "m", "paper 4.1 (r1, printed as a diameter)", "inner radius of the fork vane")
-    hammer_inner_radius: float = _param(0.0465, "m", "paper 4.1 (r2, printed as a diameter)", "inner radius of the hammer vane = outer radius of the fork vane")
+    hammer_inner_radius: float = _param(0.0465, "m", "paper 4.1 (r2, printed as a diameter)",
+                                        "inner radius of the hammer vane = outer radius of the fork vane")
     hammer_outer_radius: float = _param(0.0585, "m", "paper 4.1 (r3, printed as a diameter)", "outer radius of the hammer vane")
     hammer_length: float = _param(0.096, "m", "paper 4.1 (L3)", "axial length of the hammer head")
     fork_length: float = _param(0.086, "m", "paper 4.1 (L4)", "axial length of the fork head")
@@ -141,7 +142,8 @@ class OscillatorGeometry:
     restitution: float = _param(
         0.0, "1", "closure: Eq. 14 is plastic", "coefficient of restitution e in [0, 1] (0 = plastic)", "unit_interval")
     contact_law: str = _param(
-        "hertz", "-", "closure: Eq. 10-12 (hertz) or Eq. 19-22 (linear)", "contact law for the pulse duration", "choice:hertz,linear")
+        "hertz", "-", "closure: Eq. 10-12 (hertz) or Eq. 19-22 (linear)", "contact law for the pulse duration",
+        "choice:hertz,linear")
     youngs_modulus: float = _param(
         210.0e9, "Pa", "assumption: steel (paper silent)", "Young's modulus E of hammer, fork and valve body")
     poisson_ratio: float = _param(
