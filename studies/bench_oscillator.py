@@ -4,7 +4,7 @@ Measured side by side in one run (the machine is shared; compare the rows with e
 
 * ``no oscillator``: the foundation's one-way case (220 kN @ 12.57 rad/s, rigid bit), the floor;
 * ``pulses``: the pulse-resolved plant (bit below the tool, each impact resolved) with
-  :class:`toolbox.averaged.PulseSimulator` (funnel method), without and with JIT;
+  :class:`toolbox.pulse_simulation.PulseSimulator` (funnel method), without and with JIT;
 * ``averaged``: the averaged model (``oscillator="averaged"``, rigid bit: the slow model for
   control), without and with JIT;
 * the same two on the torsional plant alone (coupling none), the setting of a torsional MPC.
@@ -26,7 +26,7 @@ DURATION = 100.0
 
 
 def _variants():
-    from toolbox.averaged import PulseSimulator
+    from toolbox.pulse_simulation import PulseSimulator
     from toolbox.model import ModelConfig, build_model
     from toolbox.oscillator import seed000
     from toolbox.simulation import Simulator

@@ -5,7 +5,7 @@
 The severe case of the foundation (one-way coupling, 220 kN @ 12.57 rad/s, 100 s from rest,
 metrics over the last 30 s) with the bit below the tool (toolbox defaults: J = 1 kg m^2,
 k = 1e6 N m/rad, c = 1e4 N m s/rad) and the seed-000 oscillator at 0, 15, 20, 25, 30 and
-35 L/s, each impact resolved (:class:`toolbox.averaged.PulseSimulator`).  Three tools: the
+35 L/s, each impact resolved (:class:`toolbox.pulse_simulation.PulseSimulator`).  Three tools: the
 paper's (x1) and the same design scaled up (impulse x10 and x100, same timing and pulse
 widths), under both bit-rock laws (Tucker-Wang, Stribeck).  Reported: SSI and stick fractions
 (bit speed below 0.5 rad/s, the creep threshold, and below 0.1 rad/s) vs flow, as a table and
@@ -114,7 +114,7 @@ def _params(flow_lps: float):
 
 
 def _pulse_simulator(law: str, scale: float):
-    from toolbox.averaged import PulseSimulator
+    from toolbox.pulse_simulation import PulseSimulator
     from toolbox.model import ModelConfig, build_model
     tool = _tool(scale)
     model = build_model(ModelConfig(coupling=CASE["coupling"], bit_rock=law, bit_dof=True, oscillator="pulses"),

@@ -8,8 +8,9 @@ import pytest
 from scipy.integrate import solve_ivp
 from scipy.linalg import expm
 
-from toolbox.averaged import (PulseSimulator, ScaledTool, averaged_bit_torque, averaged_bit_torque_expr,
-                              dither_waveform, slow_speed)
+from toolbox.averaged import (ScaledTool, averaged_bit_torque, averaged_bit_torque_expr, dither_waveform,
+                              slow_speed)
+from toolbox.pulse_simulation import PulseSimulator
 from toolbox.bitrock import bit_rock_torque
 from toolbox.model import ModelConfig, build_model
 from toolbox.oscillator import seed000

@@ -7,7 +7,8 @@ import casadi as ca
 import numpy as np
 import pytest
 
-from toolbox.averaged import OSCILLATOR_MIN_FLOW, PulseSimulator, ScaledTool
+from toolbox.averaged import OSCILLATOR_MIN_FLOW, ScaledTool
+from toolbox.pulse_simulation import PulseSimulator
 from toolbox.bitrock import bit_rock_torque
 from toolbox.model import ModelConfig, build_model
 from toolbox.oscillator import seed000

@@ -15,19 +15,12 @@ Three pieces (docs/oscillator-in-plant.md derives and validates them):
   differentiable in the bit speed, the flow and every plant parameter.
 * :class:`ScaledTool` -- a tool whose impulses are ``scale`` times those of another (same timing,
   same pulse widths, so ``scale`` times the peak torque): the "tool scaled up" of the study.
-* :class:`PulseSimulator` -- the :class:`~toolbox.simulation.Simulator` for a pulse-resolved
-  plant.  The pulses are 0.08-0.18 ms wide and 5-40 ms apart: a variable-step BDF integrator
-  steps over them unless told they are coming.  The default "funnel" method integrates one extra
-  sentinel state whose derivatives grow like 1/|time to the next pulse|, so the error control
-  shrinks the steps towards each pulse and resolves it, in one integration with no restarts;
-  ``method="cap"`` caps the step everywhere (the reference).  The model -- the phase state and
-  the impact torque -- is the same CasADi model either way (the tests check the impulse delivered
-  per half-cycle to 1e-4 and that both methods agree).
+* The pulse-resolved plant's simulator lives in :mod:`toolbox.pulse_simulation`
+  (:class:`~toolbox.pulse_simulation.PulseSimulator`).
 """
 
 from __future__ import annotations
 
-import dataclasses
 import math
 from dataclasses import dataclass
 from typing import Any
@@ -35,7 +28,7 @@ from typing import Any
 import casadi as ca
 import numpy as np
 
-from .simulation import SimulationResult, Simulator
+from .simulation import SimulationResult
 
 __all__ = [
     "OSCILLATOR_MIN_FLOW",
@@ -44,7 +37,6 @@ __all__ = [
     "averaged_bit_torque_expr",
     "averaged_bit_torque",
     "dither_waveform",
-    "PulseSimulator",
     "slow_speed",
 ]
 
@@ -344,97 +336,3 @@ def slow_speed(result: SimulationResult, window_s: float, signal: str = "bit_spe
 # ------------------------------------------------------------------------------------------------
 # Pulse-aware simulator
 # ------------------------------------------------------------------------------------------------
-class PulseSimulator(Simulator):
-    """:class:`Simulator` for a pulse-resolved plant (``oscillator="pulses"``).
-
-    A variable-step BDF integrator steps over a 0.1 ms pulse unless something tells it the pulse
-    is coming.  Two ways are offered:
-
-    ``method="funnel"`` (default)
-        One extra *sentinel* state ``z`` is integrated with the plant (and dropped from the
-        result): ``z' = A gate sum_j (1/sqrt(D_j^2 + w_j^2) - mean)``, where ``D_j`` is the time
-        [s] to the centre of pulse j (from the phase state, wrapped to half a cycle) and ``w_j`` its
-        width.  Its k-th derivative is about ``A k! / |D|^(k+1)``, so the integrator's error test
-        on ``z`` keeps every step below a fixed fraction of the time to the next pulse (a "funnel"
-        of steps that shrink towards each pulse and grow after it), down to a fraction of the
-        pulse width inside it.  ``A = funnel_gain * atol``.  The pulses are then resolved by the
-        plant's own error control, in one CasADi integration per chunk, with no restarts.
-    ``method="cap"``
-        ``max_step_size = max_step_fraction`` x the narrowest pulse width, everywhere: simple,
-        robust, and 2-3 times slower; the tests use it as the reference.
-
-    Other arguments as :class:`Simulator`; ``tool`` is the model's oscillator (default seed000()).
-    """
-
-    _resolves_pulses = True
-
-    def __init__(self, model, tool=None, dt: float = 1e-3, solver: str = "cvodes", rtol: float = 1e-7,
-                 atol: float = 1e-10, chunk: float = 10.0, max_steps: int = 5_000_000, jit: bool = False,
-                 method: str = "funnel", funnel_gain: float = 1000.0, max_step_fraction: float = 0.5,
-                 cap_flow_range: tuple = (0.015, 0.035)):
-        if "oscillator_phase" not in model.state_names:
-            raise ValueError(f"PulseSimulator needs a model with oscillator='pulses'; {model.name} has no "
-                             "oscillator_phase state")
-        if method not in ("funnel", "cap"):
-            raise ValueError(f"method = {method!r}: must be 'funnel' or 'cap'")
-        if tool is None:
-            from .oscillator import seed000
-            tool = seed000()
-        self.plant_model, self.tool, self.method = model, tool, method
-        self.funnel_gain, self.max_step_fraction = float(funnel_gain), float(max_step_fraction)
-        if method == "funnel":
-            sim_model = _with_funnel(model, tool, funnel_gain * atol)
-        else:
-            sim_model = model
-        super().__init__(sim_model, dt=dt, solver=solver, rtol=rtol, atol=atol, chunk=chunk,
-                         max_steps=max_steps, jit=jit)
-        if method == "cap":
-            lo, hi = cap_flow_range
-            widths = [min(float(w) for w in tool.train_terms(q)["widths"]) for q in np.linspace(lo, hi, 9)]
-            self.max_step = self.max_step_fraction * min(widths)
-            self._opts = dict(self._opts, max_step_size=self.max_step)
-            dae = {"x": sim_model.x, "u": sim_model.u, "p": sim_model.p, "ode": sim_model.rhs}
-            grid = self.dt * np.arange(1, self.steps_per_chunk + 1)
-            self._integrator = ca.integrator("plant", solver, dae, 0.0, grid, self._opts)
-            self._one_step = ca.integrator("plant_step", solver, dae, 0.0, self.dt, self._opts)
-        else:
-            self.max_step = None
-
-    def make_step(self, x, u, p):
-        x = np.asarray(x, float).ravel()
-        if self.method == "funnel":
-            return super().make_step(np.append(x, 0.0), u, p)[:-1]
-        return super().make_step(x, u, p)
-
-    def run(self, params, duration: float, x0=None, input_signal=None, metadata=None) -> SimulationResult:
-        if x0 is not None and self.method == "funnel":
-            x0 = np.append(np.asarray(x0, float).ravel(), 0.0)
-        r = super().run(params, duration, x0=x0, input_signal=input_signal, metadata=metadata)
-        stats = dict(r.stats, pulse_method=self.method, max_step=self.max_step,
-                     funnel_gain=self.funnel_gain if self.method == "funnel" else None)
-        if self.method == "cap":
-            return dataclasses.replace(r, stats=stats)
-        m = self.plant_model
-        return SimulationResult(r.time, r.states[:, :-1], r.outputs, r.inputs, m.state_names, m.state_units,
-                                r.output_names, r.output_units, r.input_names, r.input_units, r.parameters,
-                                dict(r.model, name=m.name), stats)
-
-
-def _with_funnel(model, tool: Any, gain: float):
-    """The model with the sentinel state ``pulse_funnel`` appended (see :class:`PulseSimulator`)."""
-    phase = model.x[model.state_index("oscillator_phase")]
-    flow = model.u[model.input_index("flow")]
-    q_eff, gate = effective_flow(flow)
-    d = tool.train_terms(q_eff)
-    period = d["period"]
-    zdot = 0.0
-    for onset, width in zip(d["impact_times"], d["widths"]):
-        x = phase - (onset + 0.5 * width) / period
-        s = x - ca.floor(x + 0.5)                       # cycles, in [-0.5, 0.5)
-        D = s * period                                  # seconds to the pulse centre
-        mean = (2.0 / period) * ca.asinh(0.5 * period / width)
-        zdot = zdot + 1.0 / ca.sqrt(D * D + width * width) - mean
-    z = ca.SX.sym("pulse_funnel")
-    return dataclasses.replace(
-        model, name=model.name, x=ca.vertcat(model.x, z), rhs=ca.vertcat(model.rhs, gain * gate * zdot),
-        state_names=model.state_names + ("pulse_funnel",), state_units=model.state_units + ("s",), _cache={})

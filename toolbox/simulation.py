@@ -196,7 +196,7 @@ class Simulator:
         A pulse-resolved oscillator model (``oscillator="pulses"``) has 0.1 ms impacts that a
         variable-step BDF steps straight over, silently losing them: such models are refused
         unless this is set (to demonstrate the effect).  Use
-        :class:`toolbox.averaged.PulseSimulator`, or :func:`simulator_for`, which picks it.
+        :class:`toolbox.pulse_simulation.PulseSimulator`, or :func:`simulator_for`, which picks it.
     """
 
     _resolves_pulses = False  # PulseSimulator sets this
@@ -208,7 +208,7 @@ class Simulator:
             raise ValueError(f"solver = {solver!r}: must be one of {', '.join(SOLVERS)}")
         if "oscillator_phase" in model.state_names and not (self._resolves_pulses or allow_stepping_over_pulses):
             raise ValueError(f"{model.name} resolves each oscillator impact (0.1 ms pulses) and a plain Simulator "
-                             "steps over them: use toolbox.averaged.PulseSimulator (or simulator_for(model))")
+                             "steps over them: use toolbox.pulse_simulation.PulseSimulator (or simulator_for(model))")
         if not (np.isfinite(dt) and dt > 0):
             raise ValueError(f"dt = {dt!r} s: must be finite and > 0")
         if not (rtol > 0 and atol > 0):
@@ -404,10 +404,10 @@ def _last_line(err: Exception) -> str:
 
 
 def simulator_for(model: SymbolicModel, oscillator_tool=None, **kwargs) -> "Simulator":
-    """The right simulator for ``model``: :class:`~toolbox.averaged.PulseSimulator` when it
+    """The right simulator for ``model``: :class:`~toolbox.pulse_simulation.PulseSimulator` when it
     resolves oscillator impacts, :class:`Simulator` otherwise.  ``kwargs`` go to the constructor."""
     if "oscillator_phase" in model.state_names:
-        from .averaged import PulseSimulator
+        from .pulse_simulation import PulseSimulator
         return PulseSimulator(model, tool=oscillator_tool, **kwargs)
     return Simulator(model, **kwargs)
 

@@ -72,7 +72,7 @@ def run(args) -> int:
     start = time.perf_counter()
     model = build_model(config, oscillator_tool=tool)
     if oscillator == "pulses":
-        from toolbox.averaged import PulseSimulator
+        from toolbox.pulse_simulation import PulseSimulator
         simulator = PulseSimulator(model, tool=tool, dt=args.dt)
     else:
         simulator = Simulator(model, dt=args.dt)
