@@ -135,8 +135,8 @@ def run_classical_design(params: PlantParameters, out_dir: str | Path | None = N
     result = ClassicalDesignResult(r_soft, r_stiff, params, tuple(files))
     if out_dir is not None:
         path = Path(out_dir) / "summary.json"
-        from studies.commands.common import _clean
-        path.write_text(json.dumps(_clean(result.as_dict()), indent=2, allow_nan=False))
+        from toolbox.serialization import jsonable
+        path.write_text(json.dumps(jsonable(result.as_dict()), indent=2, allow_nan=False))
         files.append(str(path))
         result = ClassicalDesignResult(r_soft, r_stiff, params, tuple(files))
     return result

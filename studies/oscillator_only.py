@@ -306,8 +306,8 @@ def run(out_dir: Path | None = None, duration: float = 100.0, laws=LAWS, scales=
     report["wall_time_s"] = time.perf_counter() - start
     if out_dir is not None:
         out_dir.mkdir(parents=True, exist_ok=True)
-        from studies.commands.common import _clean
-        (out_dir / "report.json").write_text(json.dumps(_clean(report), indent=2))
+        from toolbox.serialization import jsonable
+        (out_dir / "report.json").write_text(json.dumps(jsonable(report), indent=2))
         (out_dir / "table.txt").write_text(format_report(report) + "\n")
         _figure(report, out_dir / "oscillator_only.png")
     return report

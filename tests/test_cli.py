@@ -9,22 +9,14 @@ import sys
 import numpy as np
 import pytest
 
-from studies.cli import main
-
-SIMULATE_KEYS = {"ssi", "stick_fraction", "mean_bit_speed", "max_bit_speed", "min_bit_speed", "stick_slip_period",
-                 "whirl_frequency_hz", "contact_fraction", "max_radial_displacement", "wall_time_s"}
+from conftest import SIMULATE_KEYS
 
 
-def run_cli(capsys, *argv):
-    code = main(list(argv))
-    captured = capsys.readouterr()
-    return code, captured.out, captured.err
 
-
-def test_simulate_json_torsional_stick_slip(capsys):
+def test_simulate_json_torsional_stick_slip(cli):
     # Torsion alone at 220 kN, 12.57 rad/s: the seeds README's stick-slip limit cycle
     # (SSI ~1.05-1.12, max ~2.26 Omega, period ~8.22 s).  Tolerances are the README's ranges.
-    code, out, err = run_cli(capsys, "simulate", "--coupling", "none", "--json")
+    code, out, err = cli("simulate", "--coupling", "none", "--json")
     assert code == 0, err
     data = json.loads(out)
     assert SIMULATE_KEYS <= set(data)
@@ -35,9 +27,9 @@ def test_simulate_json_torsional_stick_slip(capsys):
     assert data["wall_time_s"] > 0
 
 
-def test_simulate_rpm_and_set_and_out(capsys, tmp_path):
+def test_simulate_rpm_and_set_and_out(cli, tmp_path):
     out_file = tmp_path / "run"
-    code, out, err = run_cli(capsys, "simulate", "--coupling", "none", "--rpm", "100", "--wob", "160e3",
+    code, out, err = cli("simulate", "--coupling", "none", "--rpm", "100", "--wob", "160e3",
                              "--set", "b1=1.91", "--duration", "100", "--window", "10", "--out", str(out_file), "--json")
     assert code == 0, err
     data = json.loads(out)
@@ -60,8 +52,8 @@ def test_simulate_rpm_and_set_and_out(capsys, tmp_path):
     (["simulate", "--speed", "1", "--rpm", "10"], "not allowed with"),
     (["params", "--set", "wob"], "expected NAME=VALUE"),
 ])
-def test_bad_input_one_line_exit_2(capsys, argv, fragment):
-    code, out, err = run_cli(capsys, *argv)
+def test_bad_input_one_line_exit_2(cli, argv, fragment):
+    code, out, err = cli(*argv)
     assert code == 2
     lines = [ln for ln in err.splitlines() if ln.strip()]
     assert len(lines) == 1, err
@@ -70,8 +62,8 @@ def test_bad_input_one_line_exit_2(capsys, argv, fragment):
     assert "Traceback" not in err and "nan" not in out.lower()
 
 
-def test_params_lists_every_parameter_with_unit_and_source(capsys):
-    code, out, _ = run_cli(capsys, "params", "--json")
+def test_params_lists_every_parameter_with_unit_and_source(cli):
+    code, out, _ = cli("params", "--json")
     assert code == 0
     rows = json.loads(out)
     names = [r["name"] for r in rows]

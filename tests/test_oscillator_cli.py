@@ -7,22 +7,14 @@ import json
 
 import pytest
 
-from studies.cli import main
+from conftest import SIMULATE_KEYS
 
 SUMMARY_KEYS = {"period_s", "frequency_hz", "impulses_Nms", "peak_torque_Nm", "mean_abs_torque_Nm",
                 "contact_duration_s", "pressure_drop_Pa"}
-FOUNDATION_KEYS = {"ssi", "stick_fraction", "mean_bit_speed", "max_bit_speed", "min_bit_speed", "stick_slip_period",
-                   "whirl_frequency_hz", "contact_fraction", "max_radial_displacement", "wall_time_s"}
 
 
-def run_cli(capsys, *argv):
-    code = main(list(argv))
-    captured = capsys.readouterr()
-    return code, captured.out, captured.err
-
-
-def test_oscillator_json(capsys):
-    code, out, err = run_cli(capsys, "oscillator", "--flow", "30", "--json")
+def test_oscillator_json(cli):
+    code, out, err = cli("oscillator", "--flow", "30", "--json")
     assert code == 0, err
     data = json.loads(out)
     assert SUMMARY_KEYS <= set(data)
@@ -35,8 +27,8 @@ def test_oscillator_json(capsys):
     assert data["pressure_drop_Pa"] == pytest.approx(46.64e3, rel=1e-3)
 
 
-def test_oscillator_text_and_preset(capsys):
-    code, out, _ = run_cli(capsys, "oscillator", "--preset", "seed000", "--flow", "20")
+def test_oscillator_text_and_preset(cli):
+    code, out, _ = cli("oscillator", "--preset", "seed000", "--flow", "20")
     assert code == 0 and "141.3 ms" in out and "pressure drop" in out
 
 
@@ -49,47 +41,47 @@ def test_oscillator_text_and_preset(capsys):
     (["simulate", "--flow", "-1"], "must lie in [0, 200] L/s"),
     (["study", "oscillator-only", "--laws", "coulomb"], "unknown bit-rock law"),
 ])
-def test_bad_input_is_one_line_and_exit_2(capsys, argv, message):
-    code, out, err = run_cli(capsys, *argv)
+def test_bad_input_is_one_line_and_exit_2(cli, argv, message):
+    code, out, err = cli(*argv)
     assert code == 2
     assert message in err and len(err.strip().splitlines()) == 1
 
 
-def test_simulate_with_flow(capsys):
-    code, out, err = run_cli(capsys, "simulate", "--coupling", "none", "--flow", "30", "--duration", "3",
+def test_simulate_with_flow(cli):
+    code, out, err = cli("simulate", "--coupling", "none", "--flow", "30", "--duration", "3",
                              "--json")
     assert code == 0, err
     data = json.loads(out)
-    assert FOUNDATION_KEYS <= set(data)
+    assert SIMULATE_KEYS <= set(data)
     assert data["flow_lps"] == 30.0
     assert data["mean_bit_speed"] > 0
     assert data["ssi_slow"] is not None and data["ssi_slow"] <= data["ssi"] + 1e-9
 
 
-def test_simulate_averaged_and_stribeck(capsys):
-    code, out, err = run_cli(capsys, "simulate", "--coupling", "none", "--flow", "25", "--oscillator", "averaged",
+def test_simulate_averaged_and_stribeck(cli):
+    code, out, err = cli("simulate", "--coupling", "none", "--flow", "25", "--oscillator", "averaged",
                              "--bit-rock", "stribeck", "--tool-scale", "10", "--duration", "2", "--json")
     assert code == 0, err
     data = json.loads(out)
-    assert data["flow_lps"] == 25.0 and FOUNDATION_KEYS <= set(data)
+    assert data["flow_lps"] == 25.0 and SIMULATE_KEYS <= set(data)
 
 
-def test_simulate_without_flow_keeps_the_foundation_keys(capsys):
-    code, out, err = run_cli(capsys, "simulate", "--coupling", "none", "--duration", "2", "--bit-dof", "--json")
+def test_simulate_without_flow_keeps_the_foundation_keys(cli):
+    code, out, err = cli("simulate", "--coupling", "none", "--duration", "2", "--bit-dof", "--json")
     assert code == 0, err
     data = json.loads(out)
-    assert FOUNDATION_KEYS <= set(data) and "flow_lps" not in data
+    assert SIMULATE_KEYS <= set(data) and "flow_lps" not in data
 
 
-def test_reproduce_oscillator(capsys, tmp_path):
-    code, out, err = run_cli(capsys, "reproduce", "oscillator", "--out", str(tmp_path))
+def test_reproduce_oscillator(cli, tmp_path):
+    code, out, err = cli("reproduce", "oscillator", "--out", str(tmp_path))
     assert code == 0, err
     assert (tmp_path / "report.json").exists()
     assert list(tmp_path.glob("*.png"))
 
 
-def test_study_oscillator_only_short(capsys, tmp_path):
-    code, out, err = run_cli(capsys, "study", "oscillator-only", "--duration", "2", "--laws", "tucker-wang",
+def test_study_oscillator_only_short(cli, tmp_path):
+    code, out, err = cli("study", "oscillator-only", "--duration", "2", "--laws", "tucker-wang",
                              "--scales", "1,100", "--flows", "0,30", "--no-validate", "--no-sensitivity",
                              "--out", str(tmp_path))
     assert code == 0, err

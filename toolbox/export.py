@@ -39,12 +39,13 @@ with the same matrices and signal names.
 from __future__ import annotations
 
 import json
-import math
 from dataclasses import dataclass, field
 from pathlib import Path
 
 import control
 import numpy as np
+
+from .serialization import jsonable
 
 __all__ = ["SCHEMA", "FORMATS", "save_linear_model", "load_linear_model", "LoadedLinearModel", "to_record"]
 
@@ -84,23 +85,6 @@ class LoadedLinearModel:
     name: str = ""
 
 
-def _jsonable(obj):
-    if isinstance(obj, dict):
-        return {str(k): _jsonable(v) for k, v in obj.items()}
-    if isinstance(obj, (list, tuple)):
-        return [_jsonable(v) for v in obj]
-    if isinstance(obj, np.ndarray):
-        return _jsonable(obj.tolist())
-    if isinstance(obj, (float, np.floating)):
-        v = float(obj)
-        return v if math.isfinite(v) else None
-    if isinstance(obj, (np.integer,)):
-        return int(obj)
-    if isinstance(obj, (np.bool_,)):
-        return bool(obj)
-    return obj
-
-
 def to_record(lin) -> dict:
     """The schema's content of a :class:`toolbox.linearize.LinearModel` (numpy arrays, lists, dicts)."""
     eq = lin.equilibrium
@@ -116,7 +100,7 @@ def to_record(lin) -> dict:
         "output_names": list(lin.output_names), "output_units": list(lin.output_units),
         "x_eq": x_eq, "u_eq": u_eq, "y_eq": y_eq,
         "dropped_states": list(lin.dropped_states),
-        "operating_point": _jsonable(eq.as_dict()), "notes": list(lin.notes),
+        "operating_point": jsonable(eq.as_dict()), "notes": list(lin.notes),
     }
 
 
@@ -129,7 +113,7 @@ def save_linear_model(lin, path: str | Path) -> Path:
     rec = to_record(lin)
     path.parent.mkdir(parents=True, exist_ok=True)
     if suffix == ".json":
-        out = _jsonable({k: v for k, v in rec.items()})
+        out = jsonable({k: v for k, v in rec.items()})
         out["shapes"] = {k: list(np.shape(rec[k])) for k in ("A", "B", "C", "D")}
         path.write_text(json.dumps(out, indent=2, allow_nan=False))
     elif suffix == ".mat":

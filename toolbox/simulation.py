@@ -24,6 +24,7 @@ import numpy as np
 
 from .model import SymbolicModel
 from .parameters import PlantParameters
+from .serialization import jsonable
 
 __all__ = ["IntegrationError", "SimulationResult", "Simulator", "simulate", "simulator_for", "jit_options"]
 
@@ -130,7 +131,7 @@ class SimulationResult:
             "state_names": list(self.state_names), "state_units": list(self.state_units),
             "output_names": list(self.output_names), "output_units": list(self.output_units),
             "input_names": list(self.input_names), "input_units": list(self.input_units),
-            "parameters": self.parameters, "model": self.model, "stats": _jsonable(self.stats),
+            "parameters": self.parameters, "model": self.model, "stats": jsonable(self.stats, fallback=str),
         }
         path.with_suffix(".json").write_text(json.dumps(meta, indent=2, sort_keys=True))
         return path
@@ -150,18 +151,6 @@ class SimulationResult:
                    tuple(meta["state_names"]), tuple(meta["state_units"]), tuple(meta["output_names"]),
                    tuple(meta["output_units"]), tuple(meta["input_names"]), tuple(meta["input_units"]),
                    meta["parameters"], meta["model"], meta["stats"])
-
-
-def _jsonable(obj):
-    if isinstance(obj, dict):
-        return {str(k): _jsonable(v) for k, v in obj.items()}
-    if isinstance(obj, (list, tuple)):
-        return [_jsonable(v) for v in obj]
-    if isinstance(obj, (np.floating, float)):
-        return float(obj) if np.isfinite(obj) else None
-    if isinstance(obj, (np.integer, int, bool, str)) or obj is None:
-        return obj if not isinstance(obj, np.integer) else int(obj)
-    return str(obj)
 
 
 class Simulator:

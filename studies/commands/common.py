@@ -9,6 +9,7 @@ import sys
 from typing import Any
 
 from toolbox.parameters import ParameterError, PlantParameters, get_preset
+from toolbox.serialization import jsonable
 
 
 def add_plant_options(parser: argparse.ArgumentParser, *, operating: bool = True) -> None:
@@ -67,22 +68,5 @@ def plant_parameters(args: argparse.Namespace) -> PlantParameters:
 
 
 def print_json(obj: Any) -> None:
-    json.dump(_clean(obj), sys.stdout, indent=2, sort_keys=False, allow_nan=False)
+    json.dump(jsonable(obj), sys.stdout, indent=2, sort_keys=False, allow_nan=False)
     sys.stdout.write("\n")
-
-
-def _clean(obj: Any) -> Any:
-    """JSON-safe: NaN/inf -> null, numpy scalars -> Python."""
-    import numpy as np
-    if isinstance(obj, dict):
-        return {str(k): _clean(v) for k, v in obj.items()}
-    if isinstance(obj, (list, tuple)):
-        return [_clean(v) for v in obj]
-    if isinstance(obj, np.ndarray):
-        return _clean(obj.tolist())
-    if isinstance(obj, (float, np.floating)):
-        value = float(obj)
-        return value if math.isfinite(value) else None
-    if isinstance(obj, np.integer):
-        return int(obj)
-    return obj

@@ -79,8 +79,8 @@ def run(args) -> int:
                                                 "period": ssi.period, "duration": ssi.duration,
                                                 "wall_time_s": ssi.wall_time},
               "files": files}
-    from .common import _clean
-    (out / "map.json").write_text(json.dumps(_clean(record), indent=1, allow_nan=False))
+    from toolbox.serialization import jsonable
+    (out / "map.json").write_text(json.dumps(jsonable(record), indent=1, allow_nan=False))
     files.append(str(out / "map.json"))
     if args.json:
         print_json(record)

@@ -37,9 +37,9 @@ def run(args) -> int:
         report = study.run(out_dir)
     if out_dir is not None:
         import json
-        from .common import _clean
+        from toolbox.serialization import jsonable
         out_dir.mkdir(parents=True, exist_ok=True)
-        (out_dir / "report.json").write_text(json.dumps(_clean(report), indent=2))
+        (out_dir / "report.json").write_text(json.dumps(jsonable(report), indent=2))
     if args.json:
         print_json(report)
     else:
