@@ -13,7 +13,7 @@ import sys
 
 __all__ = ["main", "UsageError", "build_parser"]
 
-COMMAND_MODULES = ("simulate", "params", "reproduce", "study", "bench", "oscillator", "linearize", "map")
+COMMAND_MODULES = ("simulate", "params", "reproduce", "study", "bench", "oscillator", "linearize", "map", "closed_loop")
 
 
 class UsageError(Exception):

@@ -41,6 +41,7 @@ import numpy as np
 __all__ = [
     "Metrics",
     "compute_metrics",
+    "closed_loop_metrics",
     "whirl_spectrogram",
     "whirl_frequency",
     "stick_slip_period",
@@ -493,3 +494,77 @@ def whirl_spectrogram(result, nperseg: int = 2048, noverlap: int | None = None, 
     f, tt, S = sps.spectrogram(z, fs=fs, window=window, nperseg=nperseg, noverlap=noverlap,
                                return_onesided=False, detrend=detrend, scaling="density", mode="psd")
     return np.fft.fftshift(f), tt + t[0], np.fft.fftshift(S, axes=0)
+
+
+# ------------------------------------------------------------------------------------------------
+# Metrics of a ClosedLoopResult (toolbox.closed_loop)
+# ------------------------------------------------------------------------------------------------
+def closed_loop_metrics(result, window_start: float | None = None, stick_threshold: float = 0.1,
+                        creep_threshold: float = 0.5) -> dict[str, Any]:
+    """KPIs of a closed-loop run over the window ``[window_start, end]`` (default: the last 30 %).
+
+    Every key is SI; ``None`` where undefined.  The plant metrics of :func:`compute_metrics`
+    (``ssi``, ``stick_fraction``, ...) come first, then:
+
+    ``bit_speed_error``
+        (mean bit speed - mean target) / mean target over the window [-], signed.
+    ``peak_surface_torque``, ``peak_motor_torque``
+        Largest |true surface torque| and |applied motor torque| over the window [N m];
+        ``peak_surface_torque_run`` / ``peak_motor_torque_run`` over the whole run.
+    ``mean_flow_lps``
+        Mean applied flow over the window [L/s] (not SI: named so).
+    ``pump_energy_J``
+        Hydraulic energy ``int q p_standpipe dt`` over the window [J] (true pressure).
+    ``top_drive_energy_J``
+        Mechanical energy ``int T_motor w_td dt`` over the window [J] (motoring counts positive,
+        braking negative).
+    ``controller_time_median_ms``, ``controller_time_max_ms``
+        Wall time per controller step over the whole run [ms].
+    ``fallback_steps``, ``controller_errors``
+        Controller steps that fell back / raised, over the whole run.
+    ``estimator_bit_speed_rms_error``
+        RMS of (estimated - true) bit speed over the window [rad/s]; ``None`` without an estimator.
+    ``flow_clipped_by_rating``, ``motor_torque_limited_samples``
+        Samples at which the pump's pressure rating clipped the flow / the torque limit acted.
+    ``status``
+        ``"completed"`` or ``"partial"``.
+    """
+    plant = result.plant
+    m = compute_metrics(plant, window_start=window_start, stick_threshold=stick_threshold,
+                        creep_threshold=creep_threshold)
+    out: dict[str, Any] = m.as_dict()
+    t = np.asarray(result.time, float)
+    mask = (t >= m.window_start - 1e-12) & (t <= m.window_end + 1e-12)
+    ts = float(t[1] - t[0])
+    target = float(np.mean(result.setpoint[mask]))
+    out["bit_speed_error"] = (m.mean_bit_speed - target) / target if target > 0 else None
+    surface = np.abs(np.asarray(plant["surface_torque"], float))
+    motor = np.abs(result["applied.motor_torque"])
+    out["peak_surface_torque"] = float(surface[mask].max())
+    out["peak_motor_torque"] = float(motor[mask].max())
+    out["peak_surface_torque_run"] = float(surface.max())
+    out["peak_motor_torque_run"] = float(motor.max())
+    flow = result["applied.flow"]
+    out["mean_flow_lps"] = float(np.mean(flow[mask]) * 1e3)
+    # The applied inputs are held over [t_k, t_k+1): a left Riemann sum integrates them exactly.
+    inner = mask.copy()
+    inner[np.flatnonzero(mask)[-1]] = False
+    out["pump_energy_J"] = float(np.sum(flow[inner] * result.standpipe_pressure[inner]) * ts)
+    w_td = np.asarray(plant["top_drive_speed"], float)
+    torque = result["applied.motor_torque"]
+    idx = np.flatnonzero(inner)
+    out["top_drive_energy_J"] = float(np.sum(torque[idx] * 0.5 * (w_td[idx] + w_td[idx + 1])) * ts)
+    times = result.controller_time[np.isfinite(result.controller_time)]
+    out["controller_time_median_ms"] = float(np.median(times) * 1e3) if times.size else None
+    out["controller_time_max_ms"] = float(np.max(times) * 1e3) if times.size else None
+    out["fallback_steps"] = int(np.sum(result.controller_status == 1))
+    out["controller_errors"] = int(np.sum(result.controller_status == 2))
+    if "bit_speed" in result.estimate_names:
+        err = result["estimate.bit_speed"][mask] - np.asarray(plant["bit_speed"], float)[mask]
+        out["estimator_bit_speed_rms_error"] = float(np.sqrt(np.nanmean(err ** 2)))
+    else:
+        out["estimator_bit_speed_rms_error"] = None
+    out["flow_clipped_by_rating"] = int(np.sum(result["limit.flow_pressure_rating"]))
+    out["motor_torque_limited_samples"] = int(np.sum(result["limit.motor_torque_limit"]))
+    out["status"] = result.status
+    return out

@@ -1,4 +1,4 @@
-"""`stickslip bench simulate`: speed figures measured side by side (a benchmark, not a test)."""
+"""`stickslip bench simulate|closed-loop`: speed figures measured side by side (a benchmark, not a test)."""
 
 from __future__ import annotations
 
@@ -7,7 +7,9 @@ from .common import finite_float, print_json
 
 def register(sub) -> None:
     p = sub.add_parser("bench", help="benchmarks (wall times and ratios measured in one run)")
-    p.add_argument("target", choices=("simulate",), help="what to benchmark")
+    p.add_argument("target", choices=("simulate", "closed-loop"),
+                   help="what to benchmark: simulate (the open-loop plant against scipy) or closed-loop (the "
+                        "runner against the open-loop plant, estimator update times)")
     p.add_argument("--duration", type=finite_float, default=100.0, metavar="S", help="simulated time per case (100)")
     p.add_argument("--scipy-horizon", type=finite_float, default=10.0, metavar="S",
                    help="horizon of the scipy comparison for the coupled cases (10)")
@@ -21,6 +23,14 @@ def run(args) -> int:
     from studies import bench_simulate
     if args.duration <= 0 or args.scipy_horizon <= 0 or args.repeats < 1:
         raise ValueError("--duration and --scipy-horizon must be > 0, --repeats >= 1")
+    if args.target == "closed-loop":
+        from studies import bench_closed_loop
+        report = bench_closed_loop.run(duration=args.duration, repeats=args.repeats)
+        if args.json:
+            print_json(report)
+        else:
+            print(bench_closed_loop.format_report(report))
+        return 0
     report = bench_simulate.run(duration=args.duration, scipy_horizon=args.scipy_horizon, repeats=args.repeats,
                                 scipy=not args.no_scipy)
     extra = _extensions(args)

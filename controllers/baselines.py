@@ -1,0 +1,155 @@
+"""The industrial baselines a drilling engineer compares against, as discrete controllers.
+
+Each runs at the drive's rate (100 Hz by default) with anti-windup, and cites its tuning rule:
+
+* :func:`stiff_pi_controller` -- the model's default speed loop (``kp = 1e5 N m s/rad``,
+  ``ki = 2e5 N m/rad``, bandwidth ~ kp/J_td = 34 rad/s): it holds the top-drive speed and reflects
+  every torsional wave back down the string (the paper's ideal speed source, in practice).
+* :func:`softspeed_controller` -- the SoftSpeed-like PI of issue 4
+  (:func:`controllers.speed_control.softspeed_tuning`: ``ki = J_td w_s^2`` at the first torsional
+  mode, ``kp`` for the largest damping of the least-damped pole; Kyllingstad & Nessjoen,
+  SPE/IADC 119660, 2009).
+* :class:`ZTorqueController` -- Z-Torque-like torque feedback (Dwars, "Recent advances in soft
+  torque rotary systems", SPE/IADC 173037, 2015): the speed reference is the driller's set point
+  corrected by the high-passed pipe-torque estimate over the pipe's characteristic impedance,
+  ``w_ref = w_set - HP(T_surface) / Z`` with ``Z = sqrt(k_t I_pipe)``.  The top drive then behaves
+  as a damper of value ``Z`` at the string's frequencies -- a non-reflecting end for torsional
+  waves -- while the high-pass (corner well below the first mode) keeps the mean speed at the
+  set point.  The drive's own stiff speed loop tracks ``w_ref``.
+* :func:`oscillator_only` -- the stiff PI with a constant flow through the oscillator.
+
+The PI baselines command the motor torque directly (they *are* the speed loop); Z-Torque commands
+the speed reference into the drive's loop.
+"""
+
+from __future__ import annotations
+
+import math
+
+from toolbox.parameters import PlantParameters
+from toolbox.rig import DiscretePI, lag_coefficient
+
+from .base import Command, ControlContext, Controller, Estimate, Measurement
+from .speed_control import SpeedLoopTuning, characteristic_impedance, softspeed_tuning, stiff_pi
+
+__all__ = ["PISpeedController", "ZTorqueController", "stiff_pi_controller", "softspeed_controller",
+           "ztorque_controller", "oscillator_only", "BASELINES", "make_baseline"]
+
+
+class PISpeedController(Controller):
+    """A discrete PI from the speed error to the motor torque, with back-calculation anti-windup.
+
+    ``e = w_set(t) - w_measured``, ``T = sat(kp e + I)``, ``I <- I + Tc (ki e + (T - (kp e + I))/T_aw)``
+    (:class:`toolbox.rig.DiscretePI`): the discrete twin of the plant's built-in speed loop, so a
+    tuning made on the continuous linear model holds at the drive's rate.
+
+    Parameters
+    ----------
+    tuning : SpeedLoopTuning
+        ``kp`` [N m s/rad], ``ki`` [N m/rad] and the rule that chose them.
+    flow : float, optional
+        A constant flow [m^3/s] to command (the oscillator-only strategy); ``None`` leaves the flow
+        to the runner's set point.
+    antiwindup_time : float
+        Back-calculation time constant [s] (0.1 s, as the built-in loop).
+    """
+
+    def __init__(self, tuning: SpeedLoopTuning, flow: float | None = None, antiwindup_time: float = 0.1,
+                 name: str | None = None):
+        if flow is not None and not (math.isfinite(flow) and flow >= 0):
+            raise ValueError(f"flow = {flow!r} m^3/s: must be finite and >= 0")
+        self.tuning, self.flow, self.antiwindup_time = tuning, flow, float(antiwindup_time)
+        self.name = name or tuning.name
+        self.drives = ("motor_torque", "flow") if flow is not None else ("motor_torque",)
+        self._pi: DiscretePI | None = None
+        self._setpoint = None
+
+    def reset(self, context: ControlContext) -> None:
+        if self.flow is not None and not (context.rig.pump.min_flow <= self.flow <= context.rig.pump.max_flow):
+            p = context.rig.pump
+            raise ValueError(f"{self.name}: flow {self.flow * 1e3:g} L/s lies outside the pump's range "
+                             f"[{p.min_flow * 1e3:g}, {p.max_flow * 1e3:g}] L/s")
+        self._pi = DiscretePI(self.tuning.kp, self.tuning.ki, context.params["motor_torque_limit"],
+                              context.sample_time, self.antiwindup_time)
+        self._setpoint = context.speed_setpoint
+
+    def step(self, t: float, measurement: Measurement, estimate: Estimate | None = None) -> Command:
+        torque, _ = self._pi.step(self._setpoint(t) - measurement.top_drive_speed)
+        return Command(motor_torque=torque, flow=self.flow)
+
+
+class ZTorqueController(Controller):
+    """Z-Torque-like: ``w_ref = w_set - HP(T_surface) / Z`` into the drive's stiff speed loop.
+
+    Parameters
+    ----------
+    impedance : float
+        ``Z`` [N m s/rad]; the pipe's characteristic impedance ``sqrt(k_t I_pipe)`` by the rule.
+    highpass_time : float
+        Time constant ``tau`` of the first-order high-pass ``s tau / (1 + s tau)`` on the surface
+        torque [s].  Default 10 s: the corner (0.1 rad/s) lies a decade below the first torsional
+        mode (0.83 rad/s for seed 001), so the top drive is a damper ``Z`` at the mode, while the
+        mean torque (the bit's load) does not offset the mean speed.
+    """
+
+    drives = ("speed_reference",)
+
+    def __init__(self, impedance: float, highpass_time: float = 10.0, name: str = "Z-Torque-like"):
+        for label, v in (("impedance", impedance), ("highpass_time", highpass_time)):
+            if not (math.isfinite(v) and v > 0):
+                raise ValueError(f"{label} = {v!r}: must be finite and > 0")
+        self.impedance, self.highpass_time, self.name = float(impedance), float(highpass_time), name
+        self._low = None
+
+    def reset(self, context: ControlContext) -> None:
+        self._a = lag_coefficient(context.sample_time, self.highpass_time)
+        self._low = None            # the low-passed torque; HP = T - LP(T)
+        self._setpoint = context.speed_setpoint
+
+    def step(self, t: float, measurement: Measurement, estimate: Estimate | None = None) -> Command:
+        torque = measurement.surface_torque
+        if self._low is None:
+            self._low = torque
+        self._low = self._a * self._low + (1.0 - self._a) * torque
+        return Command(speed_reference=self._setpoint(t) - (torque - self._low) / self.impedance)
+
+
+def stiff_pi_controller(params: PlantParameters | None = None, flow: float | None = None) -> PISpeedController:
+    """The stiff PI: the model's default speed loop gains (``kp = 1e5``, ``ki = 2e5``)."""
+    return PISpeedController(stiff_pi(params), flow=flow)
+
+
+def softspeed_controller(params: PlantParameters, string_elements: int = 1, rule: str = "max-damping",
+                         flow: float | None = None) -> PISpeedController:
+    """The SoftSpeed-like PI tuned on the linear model at ``params`` (issue 4's tuning, see module notes)."""
+    return PISpeedController(softspeed_tuning(params, string_elements=string_elements, rule=rule), flow=flow)
+
+
+def ztorque_controller(params: PlantParameters, highpass_time: float = 10.0) -> ZTorqueController:
+    """Z-Torque-like feedback with ``Z = sqrt(k_t I_pipe)`` (458 N m s/rad for seed 001)."""
+    return ZTorqueController(characteristic_impedance(params), highpass_time)
+
+
+def oscillator_only(flow: float, params: PlantParameters | None = None) -> PISpeedController:
+    """The stiff PI with a constant ``flow`` [m^3/s] through the oscillator (no other mitigation)."""
+    return PISpeedController(stiff_pi(params), flow=flow, name="oscillator-only (stiff PI)")
+
+
+#: Command-line names of the baselines.
+BASELINES = ("stiff-pi", "softspeed", "ztorque", "oscillator-only")
+
+
+def make_baseline(name: str, params: PlantParameters, flow: float | None = None,
+                  string_elements: int = 1) -> Controller:
+    """A baseline by its command-line name, tuned at ``params`` (the design operating point)."""
+    if name == "stiff-pi":
+        return stiff_pi_controller(params, flow=flow)
+    if name == "softspeed":
+        return softspeed_controller(params, string_elements=string_elements, flow=flow)
+    if name == "ztorque":
+        return ztorque_controller(params)
+    if name == "oscillator-only":
+        if flow is None:
+            raise ValueError("oscillator-only needs a flow (--flow L_PER_S)")
+        return oscillator_only(flow, params)
+    raise ValueError(f"unknown controller '{name}' (known: {', '.join(BASELINES)})")

@@ -1,0 +1,297 @@
+"""One closed-loop case: build the plant and its rig, pick the controller and estimator by name, run, report.
+
+A sweep (benchmark, envelope, tool sizing) is a list of :class:`ClosedLoopCase` and the one function
+:func:`run_case`; the command line (``stickslip closed-loop``) runs a single case.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import importlib
+import json
+import math
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from toolbox.closed_loop import TRUTH, ClosedLoop, ClosedLoopResult, ParameterEvent
+from toolbox.metrics import closed_loop_metrics
+from toolbox.model import ModelConfig
+from toolbox.parameters import PlantParameters, seed001
+from toolbox.rig import RigParameters
+from toolbox.serialization import jsonable
+
+__all__ = ["ClosedLoopCase", "CaseOutcome", "run_case", "make_controller", "make_estimator", "make_tool", "controller_names",
+           "estimator_names", "write_outputs", "plot_closed_loop", "format_summary"]
+
+BASELINE_NAMES = ("stiff-pi", "softspeed", "ztorque", "oscillator-only")
+
+
+def _optional(module: str):
+    """The module if it imports, else None (a controller family not built yet)."""
+    try:
+        return importlib.import_module(module)
+    except ModuleNotFoundError as err:
+        if err.name == module:
+            return None
+        raise
+
+
+def controller_names() -> tuple[str, ...]:
+    """Every controller the toolbox can build by name."""
+    mpc = _optional("controllers.mpc")
+    extra = tuple(getattr(mpc, "CONTROLLER_NAMES", ())) if mpc is not None else ()
+    return BASELINE_NAMES + extra
+
+
+_ESTIMATOR_CLASSES = {"ekf": "EKF", "mhe": "MHE"}
+
+
+def _estimator_classes() -> dict:
+    est = _optional("controllers.estimation")
+    if est is None:
+        return {}
+    return {name: getattr(est, cls) for name, cls in _ESTIMATOR_CLASSES.items() if hasattr(est, cls)}
+
+
+def estimator_names() -> tuple[str, ...]:
+    return ("none", "truth") + tuple(_estimator_classes())
+
+
+@dataclass(frozen=True)
+class ClosedLoopCase:
+    """Everything that defines one closed-loop run (plain data: a sweep is a list of these).
+
+    Attributes
+    ----------
+    controller, estimator : str
+        Names (:func:`controller_names`, :func:`estimator_names`).
+    params : PlantParameters
+        The plant at ``t = 0``; ``surface_speed`` is the driller's target, ``flow_rate`` the flow set point.
+    design_params : PlantParameters or None
+        The operating point the controller is tuned at (default: ``params``).
+    rig : RigParameters
+    coupling, bit_rock, string_elements : plant structure
+    flow : float or None
+        Constant flow [m^3/s]; adds the bit below the oscillator.  ``None``: no oscillator.
+    oscillator : {"off", "pulses", "averaged"}
+    tool_scale : float
+    duration : float [s]
+    seed : int
+    controller_every, computation_delay : int
+    events : tuple of ParameterEvent
+    speed_setpoint : float, callable or None
+    controller_options : dict
+        Keyword options for the controller's factory (e.g. an MPC's horizon).
+    label : str
+    """
+
+    controller: str
+    estimator: str = "none"
+    params: PlantParameters = field(default_factory=seed001)
+    design_params: PlantParameters | None = None
+    rig: RigParameters = field(default_factory=RigParameters)
+    coupling: str = "one-way"
+    bit_rock: str = "tucker-wang"
+    string_elements: int = 1
+    flow: float | None = None
+    oscillator: str = "off"
+    tool_scale: float = 1.0
+    duration: float = 100.0
+    seed: int = 0
+    controller_every: int = 1
+    computation_delay: int = 1
+    events: tuple = ()
+    speed_setpoint: Any = None
+    controller_options: dict = field(default_factory=dict)
+    label: str = ""
+
+    def config(self) -> ModelConfig:
+        oscillator = self.oscillator if self.flow is not None else "off"
+        return ModelConfig(coupling=self.coupling, bit_rock=self.bit_rock, string_elements=self.string_elements,
+                           top_drive="torque", bit_dof=oscillator == "pulses", oscillator=oscillator)
+
+
+@dataclass(frozen=True)
+class CaseOutcome:
+    case: ClosedLoopCase
+    result: ClosedLoopResult
+    summary: dict
+    controller_name: str
+    model_name: str
+
+
+def make_tool(scale: float = 1.0):
+    from toolbox.oscillator import seed000
+    tool = seed000()
+    if scale != 1.0:
+        from toolbox.averaged import ScaledTool
+        tool = ScaledTool(tool, float(scale))
+    return tool
+
+
+def make_controller(name: str, params: PlantParameters, *, flow: float | None = None, string_elements: int = 1,
+                    options: dict | None = None):
+    """A controller by name, tuned at ``params``."""
+    options = dict(options or {})
+    if name in BASELINE_NAMES:
+        from controllers.baselines import make_baseline
+        if options:
+            raise ValueError(f"controller '{name}' takes no options (got {', '.join(options)})")
+        return make_baseline(name, params, flow=flow, string_elements=string_elements)
+    mpc = _optional("controllers.mpc")
+    if mpc is not None and name in getattr(mpc, "CONTROLLER_NAMES", ()):
+        return mpc.make_controller(name, params, **options)
+    raise ValueError(f"unknown controller '{name}' (known: {', '.join(controller_names())})")
+
+
+def make_estimator(name: str, options: dict | None = None):
+    if name == "none":
+        return None
+    if name == "truth":
+        return TRUTH
+    classes = _estimator_classes()
+    if name in classes:
+        return classes[name](**(options or {}))
+    raise ValueError(f"unknown estimator '{name}' (known: {', '.join(estimator_names())})")
+
+
+def run_case(case: ClosedLoopCase, loop: ClosedLoop | None = None) -> CaseOutcome:
+    """Run one case and compute its KPIs (:func:`toolbox.metrics.closed_loop_metrics`)."""
+    start = time.perf_counter()
+    params = case.params if case.flow is None else case.params.replace(flow_rate=case.flow)
+    tool = make_tool(case.tool_scale) if case.flow is not None else None
+    if loop is None:
+        loop = ClosedLoop(case.config(), params, rig=case.rig, tool=tool)
+    design = case.design_params or params
+    controller = make_controller(case.controller, design, flow=case.flow, string_elements=case.string_elements,
+                                 options=case.controller_options)
+    estimator = make_estimator(case.estimator)
+    result = loop.run(controller, case.duration, estimator=estimator, seed=case.seed,
+                      controller_every=case.controller_every, computation_delay=case.computation_delay,
+                      speed_setpoint=case.speed_setpoint, events=tuple(case.events))
+    summary = closed_loop_metrics(result)
+    summary["wall_time_s"] = time.perf_counter() - start
+    summary["flow_lps"] = None if case.flow is None else case.flow * 1e3
+    summary["controller"] = case.controller
+    summary["estimator"] = case.estimator
+    ordered = {k: summary.get(k) for k in _KEY_ORDER}
+    ordered.update({k: v for k, v in summary.items() if k not in ordered})
+    return CaseOutcome(case, result, ordered, getattr(controller, "name", case.controller), loop.model.name)
+
+
+_KEY_ORDER = ("ssi", "stick_fraction", "stick_fraction_creep", "mean_bit_speed", "bit_speed_error",
+              "peak_surface_torque", "peak_motor_torque", "mean_flow_lps", "pump_energy_J", "top_drive_energy_J",
+              "controller_time_median_ms", "controller_time_max_ms", "fallback_steps",
+              "estimator_bit_speed_rms_error", "wall_time_s")
+
+_UNITS = {"ssi": "-", "ssi_peak_to_mean": "-", "stick_fraction": "- (bit below 0.1 rad/s)",
+          "stick_fraction_creep": "- (bit below 0.5 rad/s: the creep of the tanh law)",
+          "mean_bit_speed": "rad/s", "min_bit_speed": "rad/s", "max_bit_speed": "rad/s", "bit_speed_error": "-",
+          "peak_surface_torque": "N m", "peak_motor_torque": "N m", "peak_surface_torque_run": "N m",
+          "peak_motor_torque_run": "N m", "mean_flow_lps": "L/s", "pump_energy_J": "J", "top_drive_energy_J": "J",
+          "controller_time_median_ms": "ms", "controller_time_max_ms": "ms", "estimator_bit_speed_rms_error": "rad/s",
+          "wall_time_s": "s", "stick_slip_period": "s", "flow_lps": "L/s", "whirl_frequency_hz": "Hz",
+          "max_radial_displacement": "m", "mean_radial_displacement": "m", "window_start": "s", "window_end": "s"}
+
+
+def format_summary(summary: dict) -> str:
+    """The KPIs as aligned text lines with units (rpm beside rad/s)."""
+    lines = []
+    for key, value in summary.items():
+        if key in ("stick_threshold", "creep_threshold", "contact_force_threshold"):
+            continue
+        unit = _UNITS.get(key, "")
+        if value is None:
+            text = "-"
+        elif isinstance(value, float):
+            text = f"{value:.6g}"
+            if unit == "rad/s":
+                text += f" rad/s ({value * 30 / math.pi:.4g} rpm)"
+                unit = ""
+        else:
+            text = str(value)
+        lines.append(f"  {key:<32} {text} {unit}".rstrip())
+    return "\n".join(lines)
+
+
+def plot_closed_loop(result: ClosedLoopResult, path: str | Path, title: str = "") -> Path:
+    """The traces a driller looks at: speeds, torques, flow and pressure, and the estimate against the truth."""
+    import matplotlib
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    t = result.time
+    has_est = "bit_speed" in result.estimate_names
+    rows = 4 if has_est else 3
+    fig, axes = plt.subplots(rows, 1, figsize=(10, 2.4 * rows + 0.6), sharex=True)
+    ax = axes[0]
+    ax.plot(t, result["bit_speed"], color="C3", lw=0.9, label="bit speed (true)")
+    ax.plot(t, result["measured.top_drive_speed"], color="C0", lw=0.9, label="top-drive speed (measured)")
+    ax.plot(t, result.setpoint, "k--", lw=0.8, label="target")
+    ax.set_ylabel("speed [rad/s]")
+    rpm = ax.secondary_yaxis("right", functions=(lambda w: w * 30 / math.pi, lambda r: r * math.pi / 30))
+    rpm.set_ylabel("[rpm]")
+    ax.legend(loc="upper right", fontsize=8, ncol=3)
+    ax = axes[1]
+    ax.plot(t, result["surface_torque"] / 1e3, color="C0", lw=0.9, label="surface torque (true)")
+    ax.plot(t, result["applied.motor_torque"] / 1e3, color="C1", lw=0.8, alpha=0.8, label="motor torque (applied)")
+    ax.plot(t, result["bit_torque"] / 1e3, color="C3", lw=0.7, alpha=0.7, label="bit torque (true)")
+    ax.set_ylabel("torque [kN m]")
+    ax.legend(loc="upper right", fontsize=8, ncol=3)
+    ax = axes[2]
+    ax.plot(t, result["applied.flow"] * 1e3, color="C2", lw=1.0, label="flow (applied)")
+    ax.set_ylabel("flow [L/s]")
+    ax.set_ylim(0.0, max(1.0, 1.15 * float(np.nanmax(result["applied.flow"])) * 1e3))
+    ax2 = ax.twinx()
+    ax2.plot(t, result["measured.standpipe_pressure"] / 1e6, color="C4", lw=0.5, alpha=0.6,
+             label="standpipe pressure (measured)")
+    ax2.set_ylabel("pressure [MPa]")
+    lines = ax.get_lines() + ax2.get_lines()
+    ax.legend(lines, [ln.get_label() for ln in lines], loc="upper right", fontsize=8)
+    if has_est:
+        ax = axes[3]
+        ax.plot(t, result["bit_speed"], color="C3", lw=0.9, label="bit speed (true)")
+        ax.plot(t, result["estimate.bit_speed"], color="k", lw=0.8, ls=":", label=f"{result.estimator} estimate")
+        dh = result["downhole.bit_speed_sample"]
+        got = np.isfinite(dh)
+        if got.any():
+            ax.plot(result["downhole.bit_speed_sample_time"][got], dh[got], "o", color="C2", ms=4,
+                    label="downhole sample (at time taken)")
+        ax.set_ylabel("bit speed [rad/s]")
+        ax.legend(loc="upper right", fontsize=8, ncol=3)
+    axes[-1].set_xlabel("time [s]")
+    est = "no estimator" if result.estimator == "none" else f"{result.estimator} estimator"
+    fig.suptitle(title or f"{result.controller} ({est}), {result.plant.model.get('name', '')}", fontsize=10)
+    fig.tight_layout()
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+    return path
+
+
+def write_outputs(outcome: CaseOutcome, out_dir: str | Path) -> list[str]:
+    """The log (npz + JSON), ``summary.json`` and ``closed_loop.png`` in ``out_dir``."""
+    out = Path(out_dir)
+    out.mkdir(parents=True, exist_ok=True)
+    log = outcome.result.save(out / "closed_loop.npz")
+    summary_path = out / "summary.json"
+    case = _case_dict(outcome.case)
+    summary_path.write_text(json.dumps(jsonable({"summary": outcome.summary, "case": case}, fallback=str),
+                                       indent=2, allow_nan=False))
+    fig = plot_closed_loop(outcome.result, out / "closed_loop.png")
+    return [str(log), str(log.with_suffix(".json")), str(summary_path), str(fig)]
+
+
+def _case_dict(case: ClosedLoopCase) -> dict:
+    d = {f.name: getattr(case, f.name) for f in dataclasses.fields(case)}
+    d["params"] = case.params.as_dict()
+    d["design_params"] = None if case.design_params is None else case.design_params.as_dict()
+    d["rig"] = case.rig.as_dict()
+    d["events"] = [{"t": e.t, "changes": dict(e.changes)} for e in case.events if isinstance(e, ParameterEvent)]
+    d["speed_setpoint"] = None if case.speed_setpoint is None else repr(case.speed_setpoint)
+    return d

@@ -1,0 +1,119 @@
+"""`stickslip closed-loop`: one closed-loop run of a controller (and an estimator) on the sampled plant."""
+
+from __future__ import annotations
+
+import argparse
+import math
+
+from .common import add_plant_options, finite_float, parse_overrides, plant_parameters, print_json
+
+#: The JSON keys named in the closed-loop issue: a public contract.
+CLOSED_LOOP_KEYS = ("ssi", "stick_fraction", "mean_bit_speed", "bit_speed_error", "peak_surface_torque",
+                    "peak_motor_torque", "mean_flow_lps", "pump_energy_J", "top_drive_energy_J",
+                    "controller_time_median_ms", "controller_time_max_ms", "fallback_steps",
+                    "estimator_bit_speed_rms_error", "wall_time_s")
+
+
+def register(sub) -> None:
+    from studies.closed_loop_study import controller_names, estimator_names
+    p = sub.add_parser("closed-loop", help="run a controller (and an estimator) on the sampled plant with a rig's "
+                                           "sensors and actuators; prints the KPIs",
+                       description="One closed-loop run from rest on built-in defaults: the one-way coupled plant "
+                                   "(--coupling), a torque-driven top drive (2900 kg m^2, 60 kN m), the drive at "
+                                   "100 Hz, seeded sensor noise, mud-pulse telemetry. KPIs over the last 30 %% "
+                                   "of the run, SI units.")
+    add_plant_options(p)
+    p.set_defaults(coupling="one-way")
+    p.add_argument("--controller", required=True, choices=controller_names(),
+                   help="the controller: " + ", ".join(controller_names()))
+    p.add_argument("--estimator", choices=estimator_names(), default="none",
+                   help="estimator beside the controller (default: none); 'truth' hands the controller the "
+                        "true state")
+    p.add_argument("--flow", type=finite_float, metavar="L_PER_S",
+                   help="mud flow [L/s]: adds the bit below the torsional oscillator, its pulses resolved "
+                        "(unless --oscillator says otherwise), at this constant flow")
+    p.add_argument("--oscillator", choices=("pulses", "averaged"),
+                   help="oscillator model with --flow (default: pulses)")
+    p.add_argument("--tool-scale", type=finite_float, default=None, metavar="X",
+                   help="impulse scale of the oscillator (a bigger tool of the seed-000 design; 1); needs --flow")
+    p.add_argument("--bit-rock", choices=("tucker-wang", "stribeck"), default="tucker-wang",
+                   help="bit-rock law (default: tucker-wang)")
+    p.add_argument("--string-elements", type=int, default=1, metavar="N",
+                   help="lumped string elements of the plant (default: 1, the paper's pendulum)")
+    p.add_argument("--duration", type=finite_float, default=100.0, metavar="S", help="simulated time [s] (100)")
+    p.add_argument("--seed", type=int, default=0, metavar="K", help="seed of every noise source (0)")
+    p.add_argument("--sample-time", type=finite_float, default=None, metavar="S",
+                   help="the drive's sample time [s] (default 0.01: 100 Hz)")
+    p.add_argument("--controller-every", type=int, default=1, metavar="M",
+                   help="the controller runs every M drive samples (1)")
+    p.add_argument("--computation-delay", type=int, default=1, metavar="D",
+                   help="controller samples from a step to its command taking effect (1)")
+    p.add_argument("--rig-set", dest="rig_overrides", action="append", default=[], metavar="NAME=VALUE",
+                   help="override a rig parameter (SI; see docs/closed-loop.md), e.g. speed_noise=0.02; repeatable")
+    p.add_argument("--out", metavar="DIR", help="write the log (closed_loop.npz/.json), summary.json and "
+                                                "closed_loop.png into DIR")
+    p.add_argument("--json", action="store_true", help="print one JSON object")
+    p.set_defaults(func=run)
+
+
+def run(args: argparse.Namespace) -> int:
+    from studies.closed_loop_study import ClosedLoopCase, run_case
+    from toolbox.rig import RigParameters
+
+    params = plant_parameters(args)
+    if not (args.duration > 0):
+        raise ValueError(f"--duration {args.duration:g}: must be > 0")
+    if args.string_elements < 1:
+        raise ValueError(f"--string-elements {args.string_elements}: must be >= 1")
+    if args.controller_every < 1:
+        raise ValueError(f"--controller-every {args.controller_every}: must be >= 1")
+    if args.computation_delay < 0:
+        raise ValueError(f"--computation-delay {args.computation_delay}: must be >= 0")
+    rig_changes = parse_overrides(args.rig_overrides)
+    if args.sample_time is not None:
+        if not args.sample_time > 0:
+            raise ValueError(f"--sample-time {args.sample_time:g} s: must be > 0")
+        rig_changes["drive_sample_time"] = args.sample_time
+    rig = RigParameters().replace(**rig_changes) if rig_changes else RigParameters()
+    if args.tool_scale is not None and args.flow is None:
+        raise ValueError("--tool-scale needs --flow (without a flow there is no oscillator)")
+    if args.oscillator is not None and args.flow is None:
+        raise ValueError(f"--oscillator {args.oscillator} needs --flow L_PER_S")
+    flow = None
+    if args.flow is not None:
+        pump = rig.pump
+        q = args.flow * 1e-3
+        if not (pump.min_flow <= q <= pump.max_flow):
+            raise ValueError(f"--flow {args.flow:g} L/s lies outside the pump's range "
+                             f"[{pump.min_flow * 1e3:g}, {pump.max_flow * 1e3:g}] L/s (the flag is in L/s)")
+        flow = q
+    if args.duration / rig.drive.drive_sample_time > 5e7:
+        raise ValueError(f"--duration {args.duration:g} s is {args.duration / rig.drive.drive_sample_time:.3g} "
+                         "drive samples: too long for one run")
+    case = ClosedLoopCase(
+        controller=args.controller, estimator=args.estimator, params=params, rig=rig, coupling=args.coupling,
+        bit_rock=args.bit_rock, string_elements=args.string_elements, flow=flow,
+        oscillator=(args.oscillator or "pulses") if flow is not None else "off",
+        tool_scale=1.0 if args.tool_scale is None else args.tool_scale, duration=args.duration, seed=args.seed,
+        controller_every=args.controller_every, computation_delay=args.computation_delay)
+    outcome = run_case(case)
+    summary = outcome.summary
+    files = []
+    if args.out:
+        from studies.closed_loop_study import write_outputs
+        files = write_outputs(outcome, args.out)
+    if args.json:
+        print_json(summary)
+        return 0
+    op = params.operating
+    estimator = "no estimator" if args.estimator == "none" else f"{args.estimator} estimator"
+    print(f"stickslip closed-loop: {outcome.controller_name} ({estimator}) on {outcome.model_name}, "
+          f"WOB {op.wob / 1e3:g} kN, target {op.surface_speed:.4g} rad/s ({op.surface_speed * 30 / math.pi:.4g} rpm), "
+          f"{args.duration:g} s from rest, KPIs over the last {0.3 * args.duration:g} s")
+    from studies.closed_loop_study import format_summary
+    print(format_summary(summary))
+    if outcome.result.status != "completed":
+        print(f"  run is PARTIAL: {outcome.result.message}")
+    for f in files:
+        print(f"  wrote {f}")
+    return 0

@@ -1,0 +1,820 @@
+"""The closed loop: a sampled plant driven the way a rig's control system drives it.
+
+One loop, owned by one runner (:class:`ClosedLoop`).  At every drive sample ``t_k = k Ts``
+(100 Hz by default) the runner
+
+1. reads the plant's state through the rig's sensors (:mod:`toolbox.rig`) into a
+   :class:`Measurement`: filtered, noisy top-drive speed and surface torque (motor torque minus
+   ``J_td`` times the filtered acceleration, as a drive reports it), the applied motor torque, the
+   pump's flow, the standpipe pressure and, when one has arrived, a downhole bit-speed sample;
+2. calls the estimator (``update(t, measurement) -> Estimate``) at every drive sample;
+3. calls the controller (``step(t, measurement, estimate) -> Command``) every
+   ``controller_every`` drive samples; a command takes effect ``computation_delay`` controller
+   samples later (one by default) and is held in between (zero-order hold);
+4. passes the command through the actuators: a speed reference through its rate limit and the
+   drive's own discrete PI speed loop, a motor torque through the torque limit, a flow through the
+   pump's range, rate limit and pressure rating (clipped and counted);
+5. advances the CasADi plant one drive sample with the applied inputs held;
+6. logs everything into a :class:`ClosedLoopResult`.
+
+Controllers and estimators never see the plant's state (except through
+``estimator="truth"``, a stand-in for a perfect estimator); they see measurements and the
+:class:`ControlContext` (the nominal parameters, the rig, the set points).
+
+The plant is any configuration of :func:`toolbox.model.build_model` with a torque-driven top
+drive (``top_drive="torque"``: the top drive's inertia and its motor-torque limit are part of the
+plant); a pulse-resolved oscillator plant is stepped with
+:class:`toolbox.pulse_simulation.PulseSimulator`.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import math
+import time as _time
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any, Callable, Protocol, Sequence, runtime_checkable
+
+import numpy as np
+
+from .model import ModelConfig, SymbolicModel, build_model
+from .parameters import ParameterError, PlantParameters
+from .rig import (DiscretePI, RigParameters, TelemetryChannel, lag_coefficient, rate_limit, rated_flow,
+                  standpipe_pressure)
+from .serialization import jsonable
+from .simulation import IntegrationError, SimulationResult, simulator_for
+
+__all__ = ["Measurement", "Command", "Estimate", "ControlContext", "ControllerProtocol", "EstimatorProtocol",
+           "ClosedLoop", "ClosedLoopResult", "ParameterEvent", "TRUTH", "ACTUATORS", "MEASUREMENT_NAMES",
+           "STATUS_CODES", "LIMIT_NAMES"]
+
+#: What a controller may drive.
+ACTUATORS = ("speed_reference", "motor_torque", "flow")
+
+#: Measured surface signals, in the order of :attr:`ClosedLoopResult.measured`.
+MEASUREMENT_NAMES = ("top_drive_speed", "surface_torque", "motor_torque", "flow", "standpipe_pressure")
+MEASUREMENT_UNITS = ("rad/s", "N m", "N m", "m^3/s", "Pa")
+
+#: Controller status per sample: code -> meaning (the log stores the code).
+STATUS_CODES = {-1: "not run", 0: "ok", 1: "fallback", 2: "error"}
+
+#: Actuator limit flags, in the order of :attr:`ClosedLoopResult.limits`.
+LIMIT_NAMES = ("motor_torque_limit", "speed_reference_rate", "speed_reference_range", "flow_range",
+               "flow_rate", "flow_pressure_rating")
+
+
+# ------------------------------------------------------------------------------------------------
+# What flows around the loop
+# ------------------------------------------------------------------------------------------------
+@dataclass(frozen=True, slots=True)
+class Measurement:
+    """What a rig measures at time ``t`` [s]; SI units.
+
+    Attributes
+    ----------
+    t : float
+        Sample time [s].
+    top_drive_speed : float
+        Filtered, noisy top-drive speed [rad/s].
+    surface_torque : float
+        String torque at the surface as the drive reports it: filtered motor torque minus
+        ``J_td`` times the acceleration of the filtered speed, plus noise [N m].
+    motor_torque : float
+        Motor torque the drive applied over the last sample (after its limit) [N m].
+    flow : float
+        Pump flow delivered over the last sample [m^3/s] (from the pump strokes: exact).
+    standpipe_pressure : float
+        Noisy standpipe pressure [Pa].
+    bit_speed_sample : float or None
+        A downhole bit-speed sample [rad/s] that arrived at this sample (a mean over the telemetry
+        window), else ``None``.
+    bit_speed_sample_time : float or None
+        When that sample was taken (the end of its averaging window) [s].
+    """
+
+    t: float
+    top_drive_speed: float
+    surface_torque: float
+    motor_torque: float
+    flow: float
+    standpipe_pressure: float
+    bit_speed_sample: float | None = None
+    bit_speed_sample_time: float | None = None
+
+
+@dataclass(frozen=True, slots=True)
+class Command:
+    """What a controller asks of the actuators; ``None`` leaves an actuator to the runner.
+
+    Attributes
+    ----------
+    speed_reference : float or None
+        Top-drive speed reference [rad/s] into the drive's speed loop.
+    motor_torque : float or None
+        Motor torque [N m] (bypasses the drive's speed loop).  At most one of the two top-drive
+        channels may be set.
+    flow : float or None
+        Mud flow [m^3/s].
+    status : str
+        ``"ok"``, ``"fallback"`` (the controller used its fallback for this step) or ``"error"``.
+    solve_time : float or None
+        The controller's own solver time [s], if it measures one (the runner measures wall time).
+    info : dict
+        Free-form diagnostics (solver status text, iterations); not logged per sample.
+    """
+
+    speed_reference: float | None = None
+    motor_torque: float | None = None
+    flow: float | None = None
+    status: str = "ok"
+    solve_time: float | None = None
+    info: dict | None = None
+
+
+@dataclass(frozen=True)
+class Estimate:
+    """An estimator's view at time ``t``: states then estimated parameters.
+
+    Attributes
+    ----------
+    t : float
+    names : tuple of str
+        Estimated quantities: the first ``n_states`` are states (e.g. ``twist``, ``bit_speed``,
+        ``top_drive_speed``), the rest parameters (e.g. ``rock_factor``).
+    mean : ndarray, shape (n,)
+    covariance : ndarray, shape (n, n)
+    n_states : int
+    consistent : bool
+        ``False`` when the estimator's own checks (innovation gate) say the estimate cannot be
+        trusted; controllers then fall back.
+    """
+
+    t: float
+    names: tuple[str, ...]
+    mean: np.ndarray
+    covariance: np.ndarray
+    n_states: int
+    consistent: bool = True
+
+    def __getitem__(self, name: str) -> float:
+        try:
+            return float(self.mean[self.names.index(name)])
+        except ValueError:
+            raise KeyError(f"the estimate has no '{name}' (it has: {', '.join(self.names)})") from None
+
+    def std(self, name: str) -> float:
+        i = self.names.index(name)
+        return float(math.sqrt(max(self.covariance[i, i], 0.0)))
+
+    @property
+    def state_names(self) -> tuple[str, ...]:
+        return self.names[:self.n_states]
+
+    @property
+    def parameter_names(self) -> tuple[str, ...]:
+        return self.names[self.n_states:]
+
+    @property
+    def parameters(self) -> dict[str, float]:
+        return {n: float(v) for n, v in zip(self.parameter_names, self.mean[self.n_states:])}
+
+
+@dataclass(frozen=True)
+class ControlContext:
+    """What controllers and estimators are told at ``reset``: design knowledge, not the plant's state.
+
+    Attributes
+    ----------
+    params : PlantParameters
+        Nominal plant parameters (the design model's; later parameter events are not announced).
+    rig : RigParameters
+    config : ModelConfig
+        The plant's structure.
+    sample_time : float
+        The controller's sample time [s].
+    drive_sample_time : float
+        The drive's (and the estimator's) sample time [s].
+    computation_delay : float
+        Time from a controller step to its command taking effect [s].
+    speed_setpoint : callable
+        The driller's target top-drive speed ``t -> rad/s``.
+    flow_setpoint : callable
+        The driller's flow ``t -> m^3/s`` (held when the controller does not drive the flow).
+    tool : object or None
+        The oscillator tool (``cycle(q)``, ``train_terms(q)``) when the string carries one.
+    rated_flow : float
+        Largest flow within the pump's range and pressure rating [m^3/s].
+    seed : int
+    """
+
+    params: PlantParameters
+    rig: RigParameters
+    config: ModelConfig
+    sample_time: float
+    drive_sample_time: float
+    computation_delay: float
+    speed_setpoint: Callable[[float], float]
+    flow_setpoint: Callable[[float], float]
+    tool: Any
+    rated_flow: float
+    seed: int
+
+    def tool_pressure_drop(self, flow: float) -> float:
+        """The tool's pressure drop [Pa] at ``flow`` [m^3/s] (0 without a tool or flow)."""
+        if self.tool is None or flow <= 0:
+            return 0.0
+        return float(self.tool.cycle(flow).pressure_drop)
+
+    def standpipe_pressure(self, flow: float) -> float:
+        """Standpipe pressure [Pa] at ``flow`` [m^3/s]: circulation losses plus the tool's drop."""
+        return standpipe_pressure(flow, self.rig.pump, self.tool_pressure_drop if self.tool is not None else None)
+
+
+@runtime_checkable
+class ControllerProtocol(Protocol):
+    """What the runner needs of a controller (``controllers.base.Controller`` implements it)."""
+
+    name: str
+    drives: tuple[str, ...]
+
+    def reset(self, context: ControlContext) -> None: ...
+
+    def step(self, t: float, measurement: Measurement, estimate: Estimate | None = None) -> Command: ...
+
+
+@runtime_checkable
+class EstimatorProtocol(Protocol):
+    """What the runner needs of an estimator (``controllers.base.Estimator`` implements it)."""
+
+    name: str
+
+    def reset(self, context: ControlContext) -> None: ...
+
+    def update(self, t: float, measurement: Measurement) -> Estimate: ...
+
+
+class _Truth:
+    """Sentinel: give the controller the plant's true state as its estimate (a perfect estimator)."""
+
+    name = "truth"
+
+    def __repr__(self) -> str:
+        return "TRUTH"
+
+
+#: Pass as ``estimator=TRUTH`` to hand the controller the true state (for controller development).
+TRUTH = _Truth()
+
+
+@dataclass(frozen=True)
+class ParameterEvent:
+    """At time ``t`` [s] the plant's parameters change (a WOB step, a formation change, off bottom)."""
+
+    t: float
+    changes: dict
+
+    def __post_init__(self) -> None:
+        if not (math.isfinite(self.t) and self.t >= 0):
+            raise ValueError(f"event time {self.t!r} s: must be finite and >= 0")
+
+
+# ------------------------------------------------------------------------------------------------
+# The result
+# ------------------------------------------------------------------------------------------------
+_FORMAT = "stickslip.ClosedLoopResult/1"
+_ARRAYS = ("time", "measured", "downhole", "requested", "applied", "limits", "estimates", "estimate_std",
+           "controller_time", "controller_status")
+
+
+@dataclass(frozen=True)
+class ClosedLoopResult:
+    """One closed-loop run, sampled at the drive's rate; every array has ``n`` rows (one per sample).
+
+    Attributes
+    ----------
+    time : ndarray, shape (n,)
+        Sample times ``t_k`` [s].
+    plant : SimulationResult
+        The true plant trajectory at the sample times (states, outputs, the inputs applied; its
+        ``inputs`` row k is the input of the interval that *ends* at ``t_k``, as in every
+        :class:`SimulationResult`).  ``compute_metrics(result.plant)`` works on it.
+    measured : ndarray, shape (n, 5)
+        :data:`MEASUREMENT_NAMES` as measured at ``t_k``.
+    downhole : ndarray, shape (n, 2)
+        ``bit_speed_sample`` and ``bit_speed_sample_time`` where a telemetry sample arrived at
+        ``t_k``; NaN elsewhere.
+    requested, applied : ndarray, shape (n, 3)
+        :data:`ACTUATORS` as the controller requested them at ``t_k`` (NaN where it did not step or
+        does not drive that actuator) and as applied on ``[t_k, t_k+1)`` after the limits
+        (``speed_reference`` is NaN while the top drive is torque-commanded).
+    limits : ndarray of bool, shape (n, 6)
+        :data:`LIMIT_NAMES`: which limit acted at ``t_k``.
+    estimate_names : tuple of str
+    estimates, estimate_std : ndarray, shape (n, ne)
+        The estimator's mean and standard deviation (ne = 0 without an estimator).
+    estimate_consistent : ndarray of bool, shape (n,)
+    controller_time : ndarray, shape (n,)
+        Wall time of each controller step [s]; NaN where it did not run.
+    controller_status : ndarray of int, shape (n,)
+        :data:`STATUS_CODES`.
+    controller, estimator : str
+        Names.
+    setpoint : ndarray, shape (n,)
+        The driller's target speed [rad/s].
+    standpipe_pressure : ndarray, shape (n,)
+        The true (noise-free) standpipe pressure at the applied flow [Pa].
+    status : str
+        ``"completed"`` or ``"partial"`` (the plant's integrator failed; ``message`` says where).
+    message : str
+    meta : dict
+        Rig parameters, seeds, sample times, counters, the wall time.
+    """
+
+    time: np.ndarray
+    plant: SimulationResult
+    measured: np.ndarray
+    downhole: np.ndarray
+    requested: np.ndarray
+    applied: np.ndarray
+    limits: np.ndarray
+    estimate_names: tuple[str, ...]
+    estimates: np.ndarray
+    estimate_std: np.ndarray
+    estimate_consistent: np.ndarray
+    controller_time: np.ndarray
+    controller_status: np.ndarray
+    setpoint: np.ndarray
+    standpipe_pressure: np.ndarray
+    controller: str
+    estimator: str
+    status: str = "completed"
+    message: str = ""
+    meta: dict = field(default_factory=dict)
+
+    # -- access by name ----------------------------------------------------------------------------
+    def __getitem__(self, name: str) -> np.ndarray:
+        """A signal by name, shape (n,).
+
+        Plain names are the plant's truth (``bit_speed``, ``surface_torque``, ...); prefixed names
+        reach the other groups: ``measured.surface_torque``, ``requested.flow``,
+        ``applied.motor_torque``, ``estimate.bit_speed``, ``estimate_std.bit_speed``,
+        ``downhole.bit_speed_sample``, ``limit.flow_pressure_rating``; and ``setpoint`` and
+        ``standpipe_pressure`` (true).
+        """
+        if name == "setpoint":
+            return self.setpoint
+        if name == "standpipe_pressure":
+            return self.standpipe_pressure
+        group, _, key = name.partition(".")
+        tables = {"measured": (MEASUREMENT_NAMES, self.measured), "requested": (ACTUATORS, self.requested),
+                  "applied": (ACTUATORS, self.applied), "estimate": (self.estimate_names, self.estimates),
+                  "estimate_std": (self.estimate_names, self.estimate_std),
+                  "downhole": (("bit_speed_sample", "bit_speed_sample_time"), self.downhole),
+                  "limit": (LIMIT_NAMES, self.limits)}
+        if key and group in tables:
+            names, table = tables[group]
+            if key not in names:
+                raise KeyError(f"unknown signal '{name}' ({group}: {', '.join(names)})")
+            return table[:, names.index(key)]
+        return self.plant[name]
+
+    def has(self, name: str) -> bool:
+        try:
+            self[name]
+        except KeyError:
+            return False
+        return True
+
+    @property
+    def n(self) -> int:
+        return len(self.time)
+
+    @property
+    def fallback_steps(self) -> int:
+        return int(np.sum(self.controller_status == 1))
+
+    # -- persistence --------------------------------------------------------------------------------
+    def save(self, path: str | Path) -> Path:
+        """Write ``path`` (.npz arrays) and ``path`` with suffix .json (metadata); the plant's trajectory goes
+        to ``<stem>_plant.npz/.json``.  Returns the npz path.  No pickle."""
+        path = Path(path)
+        if path.suffix != ".npz":
+            path = path.with_suffix(".npz")
+        path.parent.mkdir(parents=True, exist_ok=True)
+        plant_path = self.plant.save(path.with_name(path.stem + "_plant.npz"))
+        np.savez_compressed(path, time=self.time, measured=self.measured, downhole=self.downhole,
+                            requested=self.requested, applied=self.applied, limits=self.limits,
+                            estimates=self.estimates, estimate_std=self.estimate_std,
+                            estimate_consistent=self.estimate_consistent, controller_time=self.controller_time,
+                            controller_status=self.controller_status, setpoint=self.setpoint,
+                            standpipe_pressure=self.standpipe_pressure)
+        meta = {"format": _FORMAT, "plant_file": plant_path.name, "controller": self.controller,
+                "estimator": self.estimator, "status": self.status, "message": self.message,
+                "estimate_names": list(self.estimate_names), "measurement_names": list(MEASUREMENT_NAMES),
+                "measurement_units": list(MEASUREMENT_UNITS), "actuators": list(ACTUATORS),
+                "limit_names": list(LIMIT_NAMES), "status_codes": {str(k): v for k, v in STATUS_CODES.items()},
+                "meta": jsonable(self.meta, fallback=str)}
+        path.with_suffix(".json").write_text(json.dumps(meta, indent=2, sort_keys=True, allow_nan=False))
+        return path
+
+    @classmethod
+    def load(cls, path: str | Path) -> "ClosedLoopResult":
+        """Read a result written by :meth:`save`; a file that is not one is refused."""
+        path = Path(path)
+        if path.suffix != ".npz":
+            path = path.with_suffix(".npz")
+        meta_path = path.with_suffix(".json")
+        try:
+            meta = json.loads(meta_path.read_text())
+        except (OSError, json.JSONDecodeError) as err:
+            raise ValueError(f"{meta_path}: cannot read a closed-loop result ({err})") from None
+        if meta.get("format") != _FORMAT:
+            raise ValueError(f"{meta_path}: not a stickslip closed-loop result (format {meta.get('format')!r})")
+        plant = SimulationResult.load(path.with_name(meta["plant_file"]))
+        with np.load(path, allow_pickle=False) as data:
+            arrays = {k: data[k] for k in data.files}
+        n = len(arrays["time"])
+        for key, value in arrays.items():
+            if len(value) != n:
+                raise ValueError(f"{path}: array '{key}' has {len(value)} rows, 'time' has {n}: the file is damaged")
+        if len(plant.time) != n:
+            raise ValueError(f"{path}: the plant trajectory has {len(plant.time)} samples, the log {n}")
+        return cls(time=arrays["time"], plant=plant, measured=arrays["measured"], downhole=arrays["downhole"],
+                   requested=arrays["requested"], applied=arrays["applied"], limits=arrays["limits"],
+                   estimate_names=tuple(meta["estimate_names"]), estimates=arrays["estimates"],
+                   estimate_std=arrays["estimate_std"], estimate_consistent=arrays["estimate_consistent"],
+                   controller_time=arrays["controller_time"], controller_status=arrays["controller_status"],
+                   setpoint=arrays["setpoint"], standpipe_pressure=arrays["standpipe_pressure"],
+                   controller=meta["controller"], estimator=meta["estimator"],
+                   status=meta["status"], message=meta["message"], meta=meta["meta"])
+
+
+# ------------------------------------------------------------------------------------------------
+# The runner
+# ------------------------------------------------------------------------------------------------
+def _as_function(value, name: str, unit: str) -> Callable[[float], float]:
+    if callable(value):
+        return value
+    v = float(value)
+    if not math.isfinite(v):
+        raise ValueError(f"{name} = {value!r} {unit}: must be finite")
+    return lambda t: v
+
+
+#: Largest log a run may allocate [bytes] before it is refused up front.
+MAX_LOG_BYTES = 4 * 2**30
+
+
+class ClosedLoop:
+    """The closed-loop runner: a plant, its rig, and the loop that drives it.
+
+    Parameters
+    ----------
+    config : ModelConfig
+        The plant's structure.  Its top drive must be torque-driven (``top_drive="torque"``); any
+        coupling, string discretisation, bit degree of freedom and oscillator mode is accepted.
+    params : PlantParameters
+        The plant's parameters at ``t = 0`` (``surface_speed`` is the default speed set point,
+        ``flow_rate`` the default flow).
+    rig : RigParameters, optional
+    tool : optional
+        The oscillator tool (default: the seed-000 tool when the plant has an oscillator).
+    rtol, atol : float
+        Tolerances of the plant's integrator (CVODES).
+
+    The integrator is built once; :meth:`run` can be called many times (a sweep reuses it).
+    """
+
+    def __init__(self, config: ModelConfig, params: PlantParameters, rig: RigParameters | None = None,
+                 tool: Any = None, rtol: float = 1e-7, atol: float = 1e-10):
+        if config.top_drive != "torque":
+            raise ValueError(f"top_drive = {config.top_drive!r}: the closed loop drives the top drive through its "
+                             "motor torque (its inertia and torque limit belong to the plant): use top_drive='torque'")
+        self.rig = rig or RigParameters()
+        self.config, self.params = config, params
+        if config.oscillator != "off" and tool is None:
+            from .oscillator import seed000
+            tool = seed000()
+        self.tool = tool
+        self.model: SymbolicModel = build_model(config, oscillator_tool=tool)
+        self.sample_time = self.rig.drive.drive_sample_time
+        self.simulator = simulator_for(self.model, oscillator_tool=tool, dt=self.sample_time, rtol=rtol, atol=atol)
+        self._tool_dp = self._pressure_table() if tool is not None else None
+        self.rated_flow = rated_flow(self.rig.pump, self._tool_dp)
+
+    def _pressure_table(self) -> Callable[[float], float]:
+        """The tool's pressure drop dp(q), tabulated once over the pump's range (0.1 L/s steps).
+
+        Linear interpolation on q^2: the seed-000 closure gives dp exactly proportional to q^2, so
+        the table is exact for it and within 1e-4 relative for data-sheet tools.
+        """
+        q = np.linspace(0.0, self.rig.pump.max_flow, int(round(self.rig.pump.max_flow / 1e-4)) + 1)
+        dp = np.array([0.0] + [float(self.tool.cycle(float(qi)).pressure_drop) for qi in q[1:]])
+        q2 = q * q
+        return lambda flow: float(np.interp(flow * flow, q2, dp))
+
+    def standpipe_pressure(self, flow: float) -> float:
+        """Standpipe pressure [Pa] at ``flow`` [m^3/s] (without noise)."""
+        return standpipe_pressure(flow, self.rig.pump, self._tool_dp)
+
+    def context(self, controller_every: int = 1, computation_delay: int = 1, speed_setpoint=None,
+                flow_setpoint=None, seed: int = 0) -> ControlContext:
+        ts = self.sample_time
+        return ControlContext(
+            params=self.params, rig=self.rig, config=self.config, sample_time=controller_every * ts,
+            drive_sample_time=ts, computation_delay=computation_delay * controller_every * ts,
+            speed_setpoint=_as_function(self.params["surface_speed"] if speed_setpoint is None else speed_setpoint,
+                                        "speed_setpoint", "rad/s"),
+            flow_setpoint=_as_function(self.params["flow_rate"] if flow_setpoint is None else flow_setpoint,
+                                       "flow_setpoint", "m^3/s"),
+            tool=self.tool, rated_flow=self.rated_flow, seed=seed)
+
+    def run(self, controller: ControllerProtocol, duration: float, *, estimator: Any = None, seed: int = 0,
+            controller_every: int = 1, computation_delay: int = 1, speed_setpoint=None, flow_setpoint=None,
+            events: Sequence[ParameterEvent] = (), x0: np.ndarray | None = None,
+            progress: Callable[[float], None] | None = None) -> ClosedLoopResult:
+        """Run the loop for ``duration`` seconds from ``x0`` (default: rest).
+
+        Parameters
+        ----------
+        controller : ControllerProtocol
+        duration : float
+            Simulated time [s], rounded to whole drive samples.
+        estimator : EstimatorProtocol, TRUTH or None
+            Runs at every drive sample beside any controller; for a controller that does not use it
+            the estimate is only logged (and its error reported).
+        seed : int
+            Seeds every noise source (same seed, same numbers).
+        controller_every : int
+            The controller runs every this many drive samples (zero-order hold in between).
+        computation_delay : int
+            Controller samples from a step to its command taking effect (default 1; 0 for none).
+        speed_setpoint, flow_setpoint : float or callable, optional
+            The driller's targets [rad/s], [m^3/s]; default ``surface_speed`` and ``flow_rate``.
+        events : sequence of ParameterEvent
+            Changes of the plant's parameters during the run (not announced to the controller).
+        x0 : ndarray, optional
+            Initial plant state.
+        progress : callable, optional
+            Called with the simulated time now and then (about every simulated second).
+        """
+        rig, ts, model = self.rig, self.sample_time, self.model
+        if not (math.isfinite(duration) and duration > 0):
+            raise ValueError(f"duration = {duration!r} s: must be finite and > 0")
+        if not (isinstance(controller_every, int) and controller_every >= 1):
+            raise ValueError(f"controller_every = {controller_every!r}: must be an integer >= 1")
+        if not (isinstance(computation_delay, int) and computation_delay >= 0):
+            raise ValueError(f"computation_delay = {computation_delay!r}: must be an integer >= 0")
+        drives = tuple(getattr(controller, "drives", ()))
+        unknown = [d for d in drives if d not in ACTUATORS]
+        if unknown:
+            raise ValueError(f"controller {getattr(controller, 'name', controller)!r} drives {unknown}: known "
+                             f"actuators are {', '.join(ACTUATORS)}")
+        if "speed_reference" in drives and "motor_torque" in drives:
+            raise ValueError("a controller drives the top drive through its speed reference or its motor torque, "
+                             "not both")
+        n_steps = int(round(duration / ts))
+        if n_steps < 1:
+            raise ValueError(f"duration = {duration} s is shorter than one drive sample ({ts} s)")
+        n = n_steps + 1
+        est_bytes = n * 8 * (2 * model.nx + model.ny + 40)
+        if est_bytes > MAX_LOG_BYTES:
+            raise ValueError(f"duration = {duration:g} s at {ts:g} s samples needs about {est_bytes / 2**30:.1f} GiB "
+                             f"of log; the limit is {MAX_LOG_BYTES / 2**30:.0f} GiB: run shorter pieces")
+        events = sorted(events, key=lambda e: e.t)
+        params_at = [self.params]
+        for ev in events:
+            try:
+                params_at.append(params_at[-1].replace(**ev.changes))
+            except ParameterError as err:
+                raise ParameterError(f"event at t = {ev.t:g} s: {err}") from None
+        ctx = self.context(controller_every, computation_delay, speed_setpoint, flow_setpoint, seed)
+        rng = np.random.default_rng(seed)
+        # Independent streams per noise source: adding a sensor never changes another's noise.
+        rng_speed, rng_torque, rng_pressure, rng_telemetry = (np.random.default_rng(s) for s in
+                                                              np.random.SeedSequence(seed).spawn(4))
+        del rng
+        controller.reset(ctx)
+        truth = estimator is TRUTH
+        if estimator is not None and not truth:
+            estimator.reset(ctx)
+
+        p_vec = model.parameter_vector(self.params)
+        x = model.rest_state() if x0 is None else np.asarray(x0, float).ravel().copy()
+        if x.shape != (model.nx,) or not np.all(np.isfinite(x)):
+            raise ValueError(f"x0 must be finite with shape ({model.nx},) for states {model.state_names}")
+        i_td, i_bit = model.state_index("top_drive_speed"), model.state_index("bit_speed")
+        u = model.default_input(self.params.as_dict())
+        i_tm = model.input_index("motor_torque")
+        i_flow = model.input_names.index("flow") if "flow" in model.input_names else None
+        u[:] = 0.0
+
+        J_td, limit = self.params["top_drive_inertia"], self.params["motor_torque_limit"]
+        s, d, pump = rig.sensors, rig.drive, rig.pump
+        a_w, a_t = lag_coefficient(ts, s.speed_filter_time), lag_coefficient(ts, s.torque_filter_time)
+        drive_pi = DiscretePI(self.params["speed_loop_gain"], self.params["speed_loop_integral_gain"], limit, ts,
+                              d.speed_loop_antiwindup_time)
+        telemetry = TelemetryChannel(rig.telemetry, ts, rng_telemetry)
+        speed_noise = rng_speed.standard_normal(n) * s.speed_noise
+        torque_noise = rng_torque.standard_normal(n) * s.torque_noise
+        pressure_noise = rng_pressure.standard_normal(n) * s.pressure_noise
+
+        # Logs
+        X = np.empty((n, model.nx))
+        U = np.zeros((n, model.nu))
+        measured = np.full((n, len(MEASUREMENT_NAMES)), np.nan)
+        downhole = np.full((n, 2), np.nan)
+        requested = np.full((n, 3), np.nan)
+        applied = np.full((n, 3), np.nan)
+        limits = np.zeros((n, len(LIMIT_NAMES)), bool)
+        ctrl_time = np.full(n, np.nan)
+        ctrl_status = np.full(n, -1, np.int8)
+        setpoint = np.empty(n)
+        pressure = np.full(n, np.nan)
+        est_names: tuple[str, ...] | None = None
+        est_mean = est_std = None
+        est_ok = np.ones(n, bool)
+
+        # Actuator state
+        flow = min(max(ctx.flow_setpoint(0.0), pump.min_flow), self.rated_flow)
+        w0 = float(x[i_td])
+        speed_filtered, speed_filtered_prev = w0, w0
+        torque_filtered = 0.0
+        motor_torque = 0.0
+        speed_ref = w0                       # rate-limited speed reference (drive channel)
+        active = Command()                  # the command in force (ZOH)
+        pending: list[tuple[int, Command]] = []
+        delay_samples = computation_delay * controller_every
+        drives_speed, drives_torque = "speed_reference" in drives, "motor_torque" in drives
+        drives_flow = "flow" in drives
+        counters = {"flow_clipped_by_rating": 0, "flow_clipped_by_range": 0, "flow_rate_limited": 0,
+                    "motor_torque_limited": 0, "speed_reference_rate_limited": 0, "controller_errors": 0}
+        first_error = ""
+        status, message = "completed", ""
+        event_i = 0
+        event_samples: list[int] = []
+        next_progress = 1.0
+        wall0 = _time.perf_counter()
+        k_last = n - 1
+        for k in range(n):
+            t = k * ts
+            while event_i < len(events) and events[event_i].t <= t + 1e-9 * ts:
+                event_i += 1
+                p_vec = model.parameter_vector(params_at[event_i])
+                event_samples.append(k)
+            X[k] = x
+            # 1. sensors (the drive filters, then noise)
+            w_td = float(x[i_td])
+            speed_filtered_prev = speed_filtered
+            speed_filtered = a_w * speed_filtered + (1.0 - a_w) * w_td
+            torque_filtered = a_t * torque_filtered + (1.0 - a_t) * motor_torque
+            accel = (speed_filtered - speed_filtered_prev) / ts if k else 0.0
+            telemetry.push(t, float(x[i_bit]))
+            sample = telemetry.poll(t)
+            meas = Measurement(t=t, top_drive_speed=speed_filtered + speed_noise[k],
+                               surface_torque=torque_filtered - J_td * accel + torque_noise[k],
+                               motor_torque=motor_torque, flow=flow,
+                               standpipe_pressure=pressure_noise[k] + self.standpipe_pressure(flow),
+                               bit_speed_sample=None if sample is None else sample[0],
+                               bit_speed_sample_time=None if sample is None else sample[1])
+            pressure[k] = self.standpipe_pressure(flow)
+            measured[k] = (meas.top_drive_speed, meas.surface_torque, motor_torque, flow, meas.standpipe_pressure)
+            if sample is not None:
+                downhole[k] = sample
+            sp = ctx.speed_setpoint(t)
+            setpoint[k] = sp
+            # 2. estimator
+            estimate = None
+            if truth:
+                estimate = self._truth_estimate(t, x, p_vec)
+            elif estimator is not None:
+                estimate = estimator.update(t, meas)
+            if estimate is not None:
+                if est_names is None:
+                    est_names = tuple(estimate.names)
+                    est_mean = np.full((n, len(est_names)), np.nan)
+                    est_std = np.full((n, len(est_names)), np.nan)
+                est_mean[k] = estimate.mean
+                est_std[k] = np.sqrt(np.maximum(np.diag(estimate.covariance), 0.0))
+                est_ok[k] = estimate.consistent
+            # 3. controller
+            if k % controller_every == 0 and k < n - 1:
+                c0 = _time.perf_counter()
+                try:
+                    cmd = controller.step(t, meas, estimate)
+                    if not isinstance(cmd, Command):
+                        raise TypeError(f"step() returned {type(cmd).__name__}, not a Command")
+                    code = 1 if cmd.status == "fallback" else (2 if cmd.status == "error" else 0)
+                except Exception as err:  # a controller fault never loses the run: hold the last command
+                    counters["controller_errors"] += 1
+                    first_error = first_error or f"t = {t:.6g} s: {type(err).__name__}: {err}"
+                    cmd, code = None, 2
+                ctrl_time[k] = _time.perf_counter() - c0
+                ctrl_status[k] = code
+                if cmd is not None:
+                    requested[k] = (cmd.speed_reference if drives_speed and cmd.speed_reference is not None else np.nan,
+                                    cmd.motor_torque if drives_torque and cmd.motor_torque is not None else np.nan,
+                                    cmd.flow if drives_flow and cmd.flow is not None else np.nan)
+                    if delay_samples == 0:
+                        active = cmd
+                    else:
+                        pending.append((k + delay_samples, cmd))
+            while pending and pending[0][0] <= k:
+                active = pending.pop(0)[1]
+            if k == n - 1:
+                break
+            # 4. actuators
+            if drives_torque:
+                demand = active.motor_torque if active.motor_torque is not None else 0.0
+                motor_torque = min(max(demand, -limit), limit)
+                limits[k, 0] = motor_torque != demand
+                applied_ref = np.nan
+            else:
+                target = active.speed_reference if (drives_speed and active.speed_reference is not None) else sp
+                lo, hi = 0.0, d.max_speed_reference
+                clipped = min(max(target, lo), hi)
+                limits[k, 2] = clipped != target
+                new_ref = rate_limit(speed_ref, clipped, d.speed_reference_rate_limit, ts)
+                limits[k, 1] = new_ref != clipped
+                speed_ref = new_ref
+                motor_torque, saturated = drive_pi.step(speed_ref - meas.top_drive_speed)
+                limits[k, 0] = saturated
+                applied_ref = speed_ref
+            q_target = active.flow if (drives_flow and active.flow is not None) else ctx.flow_setpoint(t)
+            q_range = min(max(q_target, pump.min_flow), pump.max_flow)
+            limits[k, 3] = q_range != q_target
+            q_rate = rate_limit(flow, q_range, pump.flow_rate_limit, ts)
+            limits[k, 4] = q_rate != q_range
+            flow = min(q_rate, self.rated_flow)
+            limits[k, 5] = flow != q_rate
+            applied[k] = (applied_ref, motor_torque, flow)
+            u[i_tm] = motor_torque
+            if i_flow is not None:
+                u[i_flow] = flow
+            U[k] = u
+            # 5. plant
+            try:
+                x = self.simulator.make_step(x, u, p_vec)
+            except IntegrationError as err:
+                status, message = "partial", str(err)
+                k_last = k
+                break
+            if not np.all(np.isfinite(x)):
+                status, message = "partial", f"non-finite plant state after t = {t:.6g} s"
+                k_last = k
+                break
+            if progress is not None and t >= next_progress:
+                progress(t)
+                next_progress += 1.0
+        wall = _time.perf_counter() - wall0
+
+        m = k_last + 1
+        applied[m - 1] = applied[m - 2] if m > 1 else applied[m - 1]
+        U[m - 1] = U[m - 2] if m > 1 else U[m - 1]
+        for key, col in (("motor_torque_limited", 0), ("speed_reference_rate_limited", 1),
+                         ("flow_clipped_by_range", 3), ("flow_rate_limited", 4), ("flow_clipped_by_rating", 5)):
+            counters[key] = int(limits[:m, col].sum())
+        if est_names is None:
+            est_names, est_mean, est_std = (), np.zeros((n, 0)), np.zeros((n, 0))
+        # The plant's trajectory as a SimulationResult (inputs: the interval that ends at t_k).
+        U_end = np.vstack([U[:1], U[:m - 1]]) if m > 1 else U[:1]
+        Xm = X[:m]
+        # Outputs with the parameters in force at each sample (events change them mid-run).
+        Y = np.empty((m, model.ny))
+        starts = [0] + [k for k in event_samples if k < m] + [m]
+        for seg, (a, b) in enumerate(zip(starts[:-1], starts[1:])):
+            if b > a:
+                pv = model.parameter_vector(params_at[seg])
+                Y[a:b] = np.asarray(model.output_function()(Xm[a:b].T, U_end[a:b].T, pv[:, None])).reshape(
+                    model.ny, -1).T
+        time = ts * np.arange(m)
+        plant = SimulationResult(time, Xm, Y, U_end, model.state_names, model.state_units, model.output_names,
+                                 model.output_units, model.input_names, model.input_units,
+                                 self.params.as_dict(),
+                                 {"name": model.name, "coupling": self.config.coupling},
+                                 {"solver": self.simulator.solver, "rtol": self.simulator.rtol,
+                                  "atol": self.simulator.atol, "dt": ts, "wall_time_s": wall})
+        meta = {"wall_time_s": wall, "seed": seed, "drive_sample_time": ts,
+                "controller_sample_time": controller_every * ts, "computation_delay_s": ctx.computation_delay,
+                "duration_s": duration, "controller_drives": list(drives), "counters": counters,
+                "first_controller_error": first_error, "rated_flow": self.rated_flow, "rig": self.rig.as_dict(),
+                "config": dataclasses.asdict(self.config),
+                "events": [{"t": e.t, "changes": dict(e.changes)} for e in events],
+                "tool": getattr(self.tool, "name", type(self.tool).__name__) if self.tool is not None else None}
+        return ClosedLoopResult(
+            time=time, plant=plant, measured=measured[:m], downhole=downhole[:m], requested=requested[:m],
+            applied=applied[:m], limits=limits[:m], estimate_names=est_names, estimates=est_mean[:m],
+            estimate_std=est_std[:m], estimate_consistent=est_ok[:m], controller_time=ctrl_time[:m],
+            controller_status=ctrl_status[:m], setpoint=setpoint[:m], standpipe_pressure=pressure[:m],
+            controller=getattr(controller, "name", type(controller).__name__),
+            estimator="none" if estimator is None else getattr(estimator, "name", type(estimator).__name__),
+            status=status, message=message, meta=meta)
+
+    def _truth_estimate(self, t: float, x: np.ndarray, p_vec: np.ndarray) -> Estimate:
+        """The plant's true state (and rock factor: b0 over its nominal value) as an exact estimate."""
+        names = self.model.state_names + ("rock_factor",)
+        rock = p_vec[self.model.parameter_names.index("b0")] / self.params["b0"]
+        mean = np.append(x, rock)
+        return Estimate(t, names, mean, np.zeros((len(names), len(names))), self.model.nx)

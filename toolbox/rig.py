@@ -1,0 +1,267 @@
+"""The rig around the drill string: top drive, mud pump, surface sensors and mud-pulse telemetry.
+
+Rig hardware is data plus small pure functions (the closed-loop runner in
+:mod:`toolbox.closed_loop` owns time and calls them).  Every default carries its unit and its
+source, like the plant's parameters, so that a scenario can set it; ``RigParameters.replace``
+takes the flat field names.
+
+Sign and unit conventions: SI throughout (flow in m^3/s, pressure in Pa); positive speed and
+torque are in the drilling direction.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+from dataclasses import dataclass, field
+from typing import Any
+
+import numpy as np
+
+from .parameters import ParameterError, _p, _Validated
+
+__all__ = ["DriveParameters", "PumpParameters", "SensorParameters", "TelemetryParameters", "RigParameters",
+           "DiscretePI", "lag_coefficient", "rate_limit", "standpipe_pressure", "rated_flow",
+           "TelemetryChannel"]
+
+_THIS = "this toolbox (docs/closed-loop.md)"
+
+
+@dataclass(frozen=True)
+class DriveParameters(_Validated):
+    """The top drive's control system: its sample time, its own speed loop and its limits.
+
+    The motor-torque limit and the top-drive inertia are plant parameters
+    (``motor_torque_limit``, ``top_drive_inertia``): the drive reads them from there.
+    """
+
+    drive_sample_time: float = _p("s", "issue 7: the drive at 100 Hz", "sample time of the drive's control system",
+                                  default=0.01)
+    speed_reference_rate_limit: float = _p(
+        "rad/s^2", _THIS + ": ~19 rpm/s, the order of a top drive's speed-ramp setting",
+        "largest rate of change of the speed reference the drive accepts", default=2.0)
+    max_speed_reference: float = _p("rad/s", _THIS + ": 240 rpm, above every driller's window",
+                                    "largest speed reference the drive accepts", default=25.0)
+    speed_loop_antiwindup_time: float = _p(
+        "s", "the model's built-in speed loop (toolbox/model.py): back-calculation with 0.1 s",
+        "back-calculation time constant of the drive's PI anti-windup", default=0.1)
+
+
+@dataclass(frozen=True)
+class PumpParameters(_Validated):
+    """Mud pumps: flow range, rate limit and pressure rating; the circulating system's losses."""
+
+    min_flow: float = _p("m^3/s", _THIS + ": pumps may be stopped", "smallest flow the pumps deliver",
+                         default=0.0, nonnegative=True)
+    max_flow: float = _p("m^3/s", _THIS + ": two triplex pumps, ~950 gpm", "largest flow the pumps deliver",
+                         default=0.060)
+    flow_rate_limit: float = _p("m^3/s^2", "issue 7: about 1 L/s per s", "largest rate of change of the flow",
+                                default=1e-3)
+    pressure_rating: float = _p("Pa", _THIS + ": a 5000 psi (34.5 MPa) pump and standpipe rating",
+                                "largest standpipe pressure allowed", default=34.5e6)
+    circulation_loss_coefficient: float = _p(
+        "Pa s^2/m^6", _THIS + ": string, annulus and bit nozzles as one turbulent loss k q^2; 2e10 gives "
+        "18 MPa at 30 L/s, typical of an 8.5 in section at ~5 km",
+        "pressure loss of the circulating system without the tool: dp = k q^2", default=2.0e10, nonnegative=True)
+
+    def _check(self) -> None:
+        if self.min_flow >= self.max_flow:
+            raise ParameterError(f"min_flow = {self.min_flow:g} m^3/s: must be < max_flow = {self.max_flow:g} m^3/s")
+
+
+@dataclass(frozen=True)
+class SensorParameters(_Validated):
+    """Surface sensors: the drive's first-order filter and seeded white noise (standard deviations)."""
+
+    speed_filter_time: float = _p("s", "issue 7: a first-order drive filter of about 5 ms",
+                                  "time constant of the drive's speed filter", default=0.005)
+    torque_filter_time: float = _p("s", "issue 7: a first-order drive filter of about 5 ms",
+                                   "time constant of the drive's torque filter", default=0.005)
+    speed_noise: float = _p("rad/s", _THIS + ": ~0.1 rpm, encoder quantisation and ripple",
+                            "standard deviation of the top-drive speed noise", default=0.01, nonnegative=True)
+    torque_noise: float = _p("N m", _THIS + ": 0.3 % of the 60 kN m full scale",
+                             "standard deviation of the surface-torque noise", default=200.0, nonnegative=True)
+    pressure_noise: float = _p("Pa", _THIS + ": 0.3 % of a 35 MPa transducer",
+                               "standard deviation of the standpipe-pressure noise", default=1e5, nonnegative=True)
+
+
+@dataclass(frozen=True)
+class TelemetryParameters(_Validated):
+    """Downhole bit speed over mud-pulse telemetry: a mean over a short window, sent now and then, late."""
+
+    telemetry_interval: float = _p("s", "issue 7: every 30 s, as mud-pulse telemetry gives it",
+                                   "time between downhole bit-speed samples", default=30.0)
+    telemetry_window: float = _p("s", "issue 7: a 1 s mean", "length of the averaging window of a sample",
+                                 default=1.0)
+    telemetry_latency: float = _p("s", "issue 7: arriving 3 s late", "delay from the end of the window to arrival",
+                                  default=3.0, nonnegative=True)
+    telemetry_noise: float = _p("rad/s", _THIS + ": ~1 rpm resolution of the downhole speed word",
+                                "standard deviation of the downhole bit-speed noise", default=0.1, nonnegative=True)
+
+    def _check(self) -> None:
+        if self.telemetry_window > self.telemetry_interval:
+            raise ParameterError(f"telemetry_window = {self.telemetry_window:g} s: must be <= telemetry_interval "
+                                 f"= {self.telemetry_interval:g} s")
+
+
+_RIG_GROUPS = ("drive", "pump", "sensors", "telemetry")
+
+
+@dataclass(frozen=True)
+class RigParameters:
+    """Drive, pump, sensors and telemetry; flat field names are unique across the groups."""
+
+    drive: DriveParameters = field(default_factory=DriveParameters)
+    pump: PumpParameters = field(default_factory=PumpParameters)
+    sensors: SensorParameters = field(default_factory=SensorParameters)
+    telemetry: TelemetryParameters = field(default_factory=TelemetryParameters)
+
+    def as_dict(self) -> dict[str, float]:
+        return {f.name: getattr(getattr(self, g), f.name) for g in _RIG_GROUPS
+                for f in dataclasses.fields(getattr(self, g))}
+
+    def info(self) -> list[dict[str, Any]]:
+        """Every rig parameter with value, unit, source and description."""
+        rows = []
+        for g in _RIG_GROUPS:
+            obj = getattr(self, g)
+            for f in dataclasses.fields(obj):
+                rows.append({"name": f.name, "value": getattr(obj, f.name), "unit": f.metadata["unit"],
+                             "source": f.metadata["source"], "description": f.metadata["description"], "group": g})
+        return rows
+
+    def names(self) -> list[str]:
+        return list(self.as_dict())
+
+    def __getitem__(self, name: str) -> float:
+        return getattr(getattr(self, self._group_of(name)), name)
+
+    def _group_of(self, name: str) -> str:
+        for g in _RIG_GROUPS:
+            if name in {f.name for f in dataclasses.fields(getattr(self, g))}:
+                return g
+        raise ParameterError(f"unknown rig parameter '{name}' (known: {', '.join(self.names())})")
+
+    def replace(self, **changes: float) -> "RigParameters":
+        """A copy with the named rig parameters changed; validated again."""
+        by_group: dict[str, dict[str, float]] = {}
+        for name, value in changes.items():
+            by_group.setdefault(self._group_of(name), {})[name] = value
+        return dataclasses.replace(self, **{g: dataclasses.replace(getattr(self, g), **c)
+                                            for g, c in by_group.items()})
+
+
+# ------------------------------------------------------------------------------------------------
+# Small pure functions
+# ------------------------------------------------------------------------------------------------
+def lag_coefficient(sample_time: float, time_constant: float) -> float:
+    """``a = exp(-Ts / tau)``: a first-order lag ``y[k+1] = a y[k] + (1 - a) u[k]`` (exact for a held input)."""
+    return math.exp(-sample_time / time_constant) if time_constant > 0 else 0.0
+
+
+def rate_limit(previous: float, target: float, rate: float, sample_time: float) -> float:
+    """``target`` moved towards from ``previous`` by at most ``rate * sample_time``."""
+    step = rate * sample_time
+    return min(max(target, previous - step), previous + step)
+
+
+def standpipe_pressure(flow: float, pump: PumpParameters, tool_pressure_drop=None) -> float:
+    """Standpipe pressure [Pa] at ``flow`` [m^3/s]: ``k q^2`` plus the tool's drop ``dp(q)`` (if a tool).
+
+    ``tool_pressure_drop`` is a callable ``q -> dp`` [Pa] (the tool's ``cycle(q).pressure_drop``), or
+    ``None`` for a string without an oscillator.
+    """
+    q = max(float(flow), 0.0)
+    p = pump.circulation_loss_coefficient * q * q
+    if tool_pressure_drop is not None and q > 0:
+        p += float(tool_pressure_drop(q))
+    return p
+
+
+def rated_flow(pump: PumpParameters, tool_pressure_drop=None, tol: float = 1e-9) -> float:
+    """The largest flow [m^3/s] in the pump's range whose standpipe pressure is within the rating.
+
+    The pressure rises monotonically with flow, so bisection finds it; ``min_flow`` is returned
+    when even that breaks the rating.
+    """
+    lo, hi = pump.min_flow, pump.max_flow
+    if standpipe_pressure(hi, pump, tool_pressure_drop) <= pump.pressure_rating:
+        return hi
+    if standpipe_pressure(lo, pump, tool_pressure_drop) > pump.pressure_rating:
+        return lo
+    while hi - lo > tol:
+        mid = 0.5 * (lo + hi)
+        if standpipe_pressure(mid, pump, tool_pressure_drop) <= pump.pressure_rating:
+            lo = mid
+        else:
+            hi = mid
+    return lo
+
+
+class DiscretePI:
+    """A discrete PI on motor torque with back-calculation anti-windup (forward Euler integral).
+
+    ``u = kp e + I``, ``u_sat = clip(u, -limit, limit)``,
+    ``I <- I + Ts (ki e + (u_sat - u) / T_aw)``: the discrete twin of the model's built-in speed loop
+    (``ModelConfig(top_drive="speed-loop")``), so that a loop tuned on the continuous model keeps its
+    tuning at the drive's rate.
+    """
+
+    __slots__ = ("kp", "ki", "limit", "sample_time", "antiwindup_time", "integral")
+
+    def __init__(self, kp: float, ki: float, limit: float, sample_time: float, antiwindup_time: float = 0.1,
+                 integral: float = 0.0):
+        for name, value in (("kp", kp), ("ki", ki), ("limit", limit), ("sample_time", sample_time),
+                            ("antiwindup_time", antiwindup_time)):
+            if not (math.isfinite(value) and value >= 0) or (name in ("limit", "sample_time", "antiwindup_time")
+                                                              and value <= 0):
+                raise ValueError(f"{name} = {value!r}: must be finite and " + (">= 0" if name in ("kp", "ki")
+                                                                              else "> 0"))
+        self.kp, self.ki, self.limit = float(kp), float(ki), float(limit)
+        self.sample_time, self.antiwindup_time = float(sample_time), float(antiwindup_time)
+        self.integral = float(integral)
+
+    def step(self, error: float) -> tuple[float, bool]:
+        """Motor torque [N m] for the speed error ``error`` [rad/s], and whether it saturated."""
+        demand = self.kp * error + self.integral
+        applied = min(max(demand, -self.limit), self.limit)
+        self.integral += self.sample_time * (self.ki * error + (applied - demand) / self.antiwindup_time)
+        return applied, applied != demand
+
+
+class TelemetryChannel:
+    """Mud-pulse telemetry of the bit speed: a ``window`` mean every ``interval``, arriving ``latency`` late.
+
+    Feed it the true bit speed at every drive sample (``push``); ``poll`` returns the samples that have
+    arrived by then as ``(value, time_taken)``, where ``time_taken`` is the end of the averaging window.
+    The mean is the trapezoidal mean of the drive samples inside the window.
+    """
+
+    def __init__(self, params: TelemetryParameters, sample_time: float, rng: np.random.Generator):
+        self.params, self.sample_time, self.rng = params, float(sample_time), rng
+        self._pending: list[tuple[float, float, float]] = []   # (arrival, taken, value)
+        self._window: list[float] = []
+        self._next_end = params.telemetry_interval
+
+    def push(self, t: float, bit_speed: float) -> None:
+        p = self.params
+        eps = 1e-9 * self.sample_time
+        if t >= self._next_end - p.telemetry_window - eps:
+            self._window.append(bit_speed)
+        if t >= self._next_end - eps:
+            w = np.asarray(self._window)
+            mean = float(np.mean(0.5 * (w[1:] + w[:-1]))) if w.size > 1 else float(w[0])
+            value = mean + (p.telemetry_noise * float(self.rng.standard_normal()) if p.telemetry_noise else 0.0)
+            self._pending.append((t + p.telemetry_latency, t, value))
+            self._window = []
+            self._next_end += p.telemetry_interval
+
+    def poll(self, t: float) -> tuple[float, float] | None:
+        """The newest sample that has arrived by ``t`` and not been returned yet, else ``None``."""
+        eps = 1e-9 * self.sample_time
+        arrived = [s for s in self._pending if s[0] <= t + eps]
+        if not arrived:
+            return None
+        self._pending = [s for s in self._pending if s[0] > t + eps]
+        _, taken, value = arrived[-1]
+        return value, taken
