@@ -28,6 +28,7 @@ __all__ = ["ClosedLoopCase", "CaseOutcome", "run_case", "make_controller", "make
            "estimator_names", "write_outputs", "plot_closed_loop", "format_summary"]
 
 BASELINE_NAMES = ("stiff-pi", "softspeed", "ztorque", "oscillator-only")
+LINEAR_MPC_NAMES = ("lmpc",)
 
 
 def _optional(module: str):
@@ -44,7 +45,7 @@ def controller_names() -> tuple[str, ...]:
     """Every controller the toolbox can build by name."""
     mpc = _optional("controllers.mpc")
     extra = tuple(getattr(mpc, "CONTROLLER_NAMES", ())) if mpc is not None else ()
-    return BASELINE_NAMES + extra
+    return BASELINE_NAMES + LINEAR_MPC_NAMES + extra
 
 
 _ESTIMATOR_CLASSES = {"ekf": "EKF", "mhe": "MHE"}
@@ -81,7 +82,9 @@ class ClosedLoopCase:
     tool_scale : float
     duration : float [s]
     seed : int
-    controller_every, computation_delay : int
+    controller_every : int or None
+        Drive samples per controller step; ``None``: the controller's own ``sample_time`` (MPC), else 1.
+    computation_delay : int
     events : tuple of ParameterEvent
     speed_setpoint : float, callable or None
     controller_options : dict
@@ -102,7 +105,7 @@ class ClosedLoopCase:
     tool_scale: float = 1.0
     duration: float = 100.0
     seed: int = 0
-    controller_every: int = 1
+    controller_every: int | None = None
     computation_delay: int = 1
     events: tuple = ()
     speed_setpoint: Any = None
@@ -142,6 +145,9 @@ def make_controller(name: str, params: PlantParameters, *, flow: float | None = 
         if options:
             raise ValueError(f"controller '{name}' takes no options (got {', '.join(options)})")
         return make_baseline(name, params, flow=flow, string_elements=string_elements)
+    if name == "lmpc":
+        from controllers.linear_mpc import LinearMPC, LinearMPCSettings
+        return LinearMPC(params, LinearMPCSettings(**options))
     mpc = _optional("controllers.mpc")
     if mpc is not None and name in getattr(mpc, "CONTROLLER_NAMES", ()):
         return mpc.make_controller(name, params, **options)
@@ -170,8 +176,15 @@ def run_case(case: ClosedLoopCase, loop: ClosedLoop | None = None) -> CaseOutcom
     controller = make_controller(case.controller, design, flow=case.flow, string_elements=case.string_elements,
                                  options=case.controller_options)
     estimator = make_estimator(case.estimator)
+    every = case.controller_every
+    if every is None:
+        own = getattr(controller, "sample_time", None)
+        every = 1 if own is None else int(round(own / loop.sample_time))
+        if own is not None and abs(every * loop.sample_time - own) > 1e-9 * own:
+            raise ValueError(f"controller '{case.controller}' samples at {own:g} s, not a multiple of the drive's "
+                             f"{loop.sample_time:g} s")
     result = loop.run(controller, case.duration, estimator=estimator, seed=case.seed,
-                      controller_every=case.controller_every, computation_delay=case.computation_delay,
+                      controller_every=every, computation_delay=case.computation_delay,
                       speed_setpoint=case.speed_setpoint, events=tuple(case.events))
     summary = closed_loop_metrics(result)
     summary["wall_time_s"] = time.perf_counter() - start

@@ -44,8 +44,9 @@ def register(sub) -> None:
     p.add_argument("--seed", type=int, default=0, metavar="K", help="seed of every noise source (0)")
     p.add_argument("--sample-time", type=finite_float, default=None, metavar="S",
                    help="the drive's sample time [s] (default 0.01: 100 Hz)")
-    p.add_argument("--controller-every", type=int, default=1, metavar="M",
-                   help="the controller runs every M drive samples (1)")
+    p.add_argument("--controller-every", type=int, default=None, metavar="M",
+                   help="the controller runs every M drive samples (default: the controller's own sample time, "
+                        "0.1 s for the MPCs; 1 for the baselines)")
     p.add_argument("--computation-delay", type=int, default=1, metavar="D",
                    help="controller samples from a step to its command taking effect (1)")
     p.add_argument("--rig-set", dest="rig_overrides", action="append", default=[], metavar="NAME=VALUE",
@@ -65,7 +66,7 @@ def run(args: argparse.Namespace) -> int:
         raise ValueError(f"--duration {args.duration:g}: must be > 0")
     if args.string_elements < 1:
         raise ValueError(f"--string-elements {args.string_elements}: must be >= 1")
-    if args.controller_every < 1:
+    if args.controller_every is not None and args.controller_every < 1:
         raise ValueError(f"--controller-every {args.controller_every}: must be >= 1")
     if args.computation_delay < 0:
         raise ValueError(f"--computation-delay {args.computation_delay}: must be >= 0")
