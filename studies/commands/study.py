@@ -10,7 +10,8 @@ from __future__ import annotations
 import importlib
 
 #: study name -> module path
-STUDIES = {"classical-design": "studies.classical_design", "oscillator-only": "studies.oscillator_only"}
+STUDIES = {"classical-design": "studies.classical_design", "oscillator-only": "studies.oscillator_only",
+           "run": "studies.study_run", "tool-sizing": "studies.tool_sizing"}
 
 
 def available_studies() -> dict:

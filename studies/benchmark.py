@@ -1,0 +1,305 @@
+"""The benchmark: every strategy on every scenario, KPIs, a report that opens with the headline.
+
+``stickslip benchmark [--scenarios ...] [--strategies ...] [--out DIR] [--json]``.  Without
+arguments it is the quick headline run: the severe start-up (one-way coupled plant) for every
+strategy of ``studies/strategies.toml`` that this installation has -- oscillator-only (the
+paper's tool, and a tool with 100x its impulse) against the controller-assisted strategies.
+
+Each (scenario, strategy) pair is one case of the sweep engine (:mod:`studies.sweep`): run in
+parallel processes, resumable, its KPIs and a decimated trace in its own JSON file.  The report:
+
+* ``benchmark.md`` -- the headline, then one KPI table per scenario, then the failures (a strategy
+  that leaves stick-slip, hits a limit or whose run fails) with the measured reason;
+* ``benchmark.json`` -- everything, machine-readable;
+* ``benchmark.csv`` -- one row per case;
+* ``benchmark.nc`` -- the KPIs as an xarray dataset (dims ``scenario``, ``strategy``; netCDF 3,
+  readable without the toolbox);
+* ``traces_<scenario>.png`` -- bit and top-drive speed of every strategy; ``kpi_heatmap.png``.
+"""
+
+from __future__ import annotations
+
+import csv
+import json
+import math
+from pathlib import Path
+from typing import Sequence
+
+import numpy as np
+
+from toolbox.serialization import jsonable
+
+from .scenarios import Scenario, Strategy, case_for, load_scenario, scenario_library, strategy_library
+from .sweep import SweepCase, case_key, run_sweep
+
+__all__ = ["KPI_KEYS", "FREE_SSI", "benchmark_case", "run_benchmark", "resolve_scenarios", "resolve_strategies",
+           "HEADLINE_SCENARIOS"]
+
+#: Stick-slip free: SSI (half peak-to-peak over mean) below this, over the KPI window.
+FREE_SSI = 0.2
+
+#: KPIs of every case (SI units; rpm/L/s only where named).
+KPI_KEYS = ("ssi", "ssi_peak_to_mean", "stick_fraction", "stick_fraction_creep", "bit_speed_error", "max_bit_speed",
+            "mean_bit_speed", "peak_surface_torque", "peak_motor_torque", "peak_surface_torque_run",
+            "peak_motor_torque_run", "top_drive_energy_J", "pump_energy_J", "mean_flow_lps",
+            "controller_time_median_ms", "controller_time_p99_ms", "controller_time_max_ms", "fallback_steps",
+            "controller_errors", "motor_torque_limited_samples", "flow_clipped_by_rating",
+            "estimator_bit_speed_rms_error", "wall_time_s")
+
+HEADLINE_SCENARIOS = ("startup-severe",)
+
+_TRACE_STEP = 0.1   # s: the decimation of the stored traces
+
+
+def benchmark_case(payload: tuple[Scenario, Strategy]) -> dict:
+    """Run one strategy on one scenario; KPIs over the scenario's window and a decimated trace."""
+    from toolbox.metrics import closed_loop_metrics
+
+    from .closed_loop_study import run_case
+    scenario, strategy = payload
+    outcome = run_case(case_for(scenario, strategy))
+    r = outcome.result
+    window = scenario.window if scenario.window is not None else 0.3 * scenario.duration
+    kpis = closed_loop_metrics(r, window_start=r.time[-1] - window)
+    kpis["wall_time_s"] = outcome.summary["wall_time_s"]
+    times = r.controller_time[np.isfinite(r.controller_time)]
+    kpis["controller_time_p99_ms"] = float(np.percentile(times, 99) * 1e3) if times.size else None
+    every = max(1, int(round(_TRACE_STEP / (r.time[1] - r.time[0]))))
+    trace = {"time": r.time[::every], "bit_speed": r["bit_speed"][::every],
+             "top_drive_speed": r["top_drive_speed"][::every], "surface_torque": r["surface_torque"][::every],
+             "motor_torque": r["applied.motor_torque"][::every], "flow": r["applied.flow"][::every],
+             "setpoint": r.setpoint[::every]}
+    return {"status": r.status, "message": r.message, "kpis": {k: kpis.get(k) for k in KPI_KEYS},
+            "trace": {k: np.asarray(v, float).round(6) for k, v in trace.items()},
+            "model": outcome.model_name, "controller_name": outcome.controller_name}
+
+
+def resolve_scenarios(names: Sequence[str] | None) -> list[Scenario]:
+    """Scenario names of the library or paths of scenario files (default: the headline scenario)."""
+    library = scenario_library()
+    if not names:
+        return [library[n] for n in HEADLINE_SCENARIOS]
+    if list(names) == ["all"]:
+        return list(library.values())
+    out = []
+    for n in names:
+        if n in library:
+            out.append(library[n])
+        elif n.endswith(".toml") or Path(n).exists():
+            out.append(load_scenario(n))
+        else:
+            raise ValueError(f"unknown scenario '{n}' (library: {', '.join(library)}; or a .toml file)")
+    return out
+
+
+def resolve_strategies(names: Sequence[str] | None, file: str | None = None) -> list[Strategy]:
+    from .scenarios import load_strategies
+    library = load_strategies(file) if file else strategy_library()
+    if not names or list(names) == ["all"]:
+        return list(library.values())
+    unknown = [n for n in names if n not in library]
+    if unknown:
+        raise ValueError(f"unknown strategy '{unknown[0]}' (available: {', '.join(library)})")
+    return [library[n] for n in names]
+
+
+def run_benchmark(scenarios: Sequence[Scenario], strategies: Sequence[Strategy], out_dir: str | Path, *,
+                  workers: int | None = None, scheduler: str | None = None, progress: bool = True,
+                  figures: bool = True, resume: bool = True) -> dict:
+    """Run the matrix and write the report; returns the JSON report."""
+    out = Path(out_dir)
+    cases = [SweepCase(case_key(s.name, g.name, s.as_dict(), g.as_dict()), {"scenario": s.name, "strategy": g.name},
+                       (s, g)) for s in scenarios for g in strategies]
+    sweep = run_sweep(cases, benchmark_case, out, workers=workers, scheduler=scheduler, progress=progress,
+                      desc="benchmark", resume=resume)
+    results = {(c.labels["scenario"], c.labels["strategy"]): sweep.results[c.key] for c in cases}
+    report = _report(scenarios, strategies, results, sweep)
+    out.mkdir(parents=True, exist_ok=True)
+    (out / "benchmark.json").write_text(json.dumps(jsonable(report), indent=2, allow_nan=False))
+    _write_csv(out / "benchmark.csv", scenarios, strategies, results)
+    _write_dataset(out / "benchmark.nc", scenarios, strategies, results)
+    (out / "benchmark.md").write_text(_markdown(report))
+    if figures:
+        _figures(out, scenarios, strategies, results)
+    report["files"] = sorted(str(p) for p in out.glob("*") if p.is_file())
+    return report
+
+
+# ------------------------------------------------------------------------------------------------
+# Report
+# ------------------------------------------------------------------------------------------------
+def _is_oscillator_only(g: Strategy) -> bool:
+    return g.controller in ("oscillator-only",)
+
+
+def _verdict(res: dict) -> tuple[bool, str]:
+    """(success, reason): free of stick-slip within the limits, or why not (measured)."""
+    if res.get("status") == "failed":
+        return False, f"the run failed: {res.get('error', '')}"
+    k = res["kpis"]
+    reasons = []
+    if res.get("status") == "partial":
+        reasons.append(f"the plant's integrator failed ({res.get('message', '')[:120]})")
+    ssi = k.get("ssi")
+    if ssi is None or ssi >= FREE_SSI:
+        reasons.append(f"stick-slip remains (SSI {ssi:.3g})" if ssi is not None else "the bit does not turn")
+    if k.get("motor_torque_limited_samples"):
+        reasons.append(f"motor-torque limit reached at {k['motor_torque_limited_samples']} samples")
+    if k.get("fallback_steps"):
+        reasons.append(f"{k['fallback_steps']} controller steps fell back to the SoftSpeed-like PI")
+    if k.get("controller_errors"):
+        reasons.append(f"{k['controller_errors']} controller steps raised")
+    ok = ssi is not None and ssi < FREE_SSI and res.get("status") == "completed"
+    return ok, "; ".join(reasons)
+
+
+def _report(scenarios, strategies, results, sweep) -> dict:
+    kpis = {s.name: {g.name: results[(s.name, g.name)].get("kpis") for g in strategies} for s in scenarios}
+    verdicts = {s.name: {g.name: _verdict(results[(s.name, g.name)]) for g in strategies} for s in scenarios}
+    headline = []
+    for s in scenarios:
+        osc = [g for g in strategies if _is_oscillator_only(g)]
+        ctrl = [g for g in strategies if not _is_oscillator_only(g) and g.name != "open-loop"]
+
+        def ssi(g, row=kpis[s.name]):
+            return (row[g.name] or {}).get("ssi")
+
+        best_ctrl = min((g for g in ctrl if ssi(g) is not None), key=ssi, default=None)
+        headline.append({
+            "scenario": s.name,
+            "open_loop_ssi": next((ssi(g) for g in strategies if g.name == "open-loop"), None),
+            "oscillator_only": {g.name: ssi(g) for g in osc},
+            "controller_assisted": {g.name: ssi(g) for g in ctrl},
+            "best_controller": None if best_ctrl is None else best_ctrl.name,
+            "best_controller_ssi": None if best_ctrl is None else ssi(best_ctrl),
+            "oscillator_only_free": {g.name: verdicts[s.name][g.name][0] for g in osc},
+            "controller_free": {g.name: verdicts[s.name][g.name][0] for g in ctrl},
+        })
+    failures = [{"scenario": s.name, "strategy": g.name, "reason": verdicts[s.name][g.name][1]}
+                for s in scenarios for g in strategies if not verdicts[s.name][g.name][0]]
+    return {"scenarios": [s.as_dict() for s in scenarios], "strategies": [g.as_dict() for g in strategies],
+            "free_ssi": FREE_SSI, "headline": headline, "kpis": kpis,
+            "success": {s: {g: v[0] for g, v in row.items()} for s, row in verdicts.items()},
+            "failures": failures, "ran": sweep.ran, "skipped_done": sweep.skipped, "failed_runs": sweep.failed,
+            "wall_time_s": sweep.wall_time_s}
+
+
+def _fmt(v, digits=3) -> str:
+    if v is None:
+        return "-"
+    if isinstance(v, float):
+        return f"{v:.{digits}g}"
+    return str(v)
+
+
+def _markdown(report: dict) -> str:
+    lines = ["# Benchmark: oscillator-only against controller-assisted mitigation", ""]
+    lines.append(f"Stick-slip free means SSI < {report['free_ssi']} over the KPI window (SSI = (max - min) / "
+                 "(2 mean) of the bit speed, the half peak-to-peak convention; `ssi_peak_to_mean` is twice it).")
+    lines.append("")
+    lines.append("## Headline")
+    lines.append("")
+    for h in report["headline"]:
+        osc = ", ".join(f"{n} SSI {_fmt(v)}" for n, v in h["oscillator_only"].items()) or "none run"
+        ctrl = ", ".join(f"{n} SSI {_fmt(v)}" for n, v in h["controller_assisted"].items()) or "none run"
+        lines.append(f"- **{h['scenario']}**: open loop SSI {_fmt(h['open_loop_ssi'])}; oscillator only: {osc}; "
+                     f"controller-assisted: {ctrl}. Best: {h['best_controller']} (SSI {_fmt(h['best_controller_ssi'])}).")
+    lines.append("")
+    cols = ("ssi", "ssi_peak_to_mean", "stick_fraction_creep", "bit_speed_error", "max_bit_speed",
+            "peak_surface_torque", "peak_motor_torque", "top_drive_energy_J", "pump_energy_J",
+            "controller_time_median_ms", "controller_time_max_ms", "fallback_steps")
+    units = ("-", "-", "-", "-", "rad/s", "N m", "N m", "J", "J", "ms", "ms", "-")
+    for s in report["scenarios"]:
+        lines.append(f"## {s['name']}")
+        lines.append("")
+        lines.append(s["description"])
+        lines.append("")
+        lines.append("| strategy | free | " + " | ".join(f"{c} [{u}]" for c, u in zip(cols, units)) + " |")
+        lines.append("|---|---|" + "---|" * len(cols))
+        for g in report["strategies"]:
+            k = report["kpis"][s["name"]][g["name"]] or {}
+            free = "yes" if report["success"][s["name"]][g["name"]] else "no"
+            lines.append(f"| {g['name']} | {free} | " + " | ".join(_fmt(k.get(c)) for c in cols) + " |")
+        lines.append("")
+    lines.append("## Where a strategy fails, and why (measured)")
+    lines.append("")
+    if not report["failures"]:
+        lines.append("Every strategy is free of stick-slip on every scenario.")
+    for f in report["failures"]:
+        lines.append(f"- {f['scenario']} / {f['strategy']}: {f['reason']}")
+    lines.append("")
+    return "\n".join(lines)
+
+
+def _write_csv(path: Path, scenarios, strategies, results) -> None:
+    with path.open("w", newline="") as fh:
+        w = csv.writer(fh)
+        w.writerow(["scenario", "strategy", "status", *KPI_KEYS])
+        for s in scenarios:
+            for g in strategies:
+                res = results[(s.name, g.name)]
+                k = res.get("kpis") or {}
+                w.writerow([s.name, g.name, res.get("status"), *[k.get(c) for c in KPI_KEYS]])
+
+
+def _write_dataset(path: Path, scenarios, strategies, results) -> None:
+    """The KPIs as an xarray dataset (netCDF 3 through scipy: no extra library needed to read it)."""
+    import xarray as xr
+    data = {}
+    for key in KPI_KEYS:
+        arr = np.full((len(scenarios), len(strategies)), np.nan)
+        for i, s in enumerate(scenarios):
+            for j, g in enumerate(strategies):
+                k = results[(s.name, g.name)].get("kpis") or {}
+                v = k.get(key)
+                arr[i, j] = np.nan if v is None else float(v)
+        data[key] = (("scenario", "strategy"), arr)
+    ds = xr.Dataset(data, coords={"scenario": [s.name for s in scenarios], "strategy": [g.name for g in strategies]},
+                    attrs={"title": "stickslip benchmark KPIs", "free_ssi": FREE_SSI,
+                           "conventions": "SI units; ssi = (max - min) / (2 mean) of the bit speed"})
+    ds.to_netcdf(path, engine="scipy")
+
+
+def _figures(out: Path, scenarios, strategies, results) -> None:
+    import matplotlib
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+    for s in scenarios:
+        fig, axes = plt.subplots(len(strategies), 1, figsize=(10, 1.7 * len(strategies) + 0.8), sharex=True,
+                                 squeeze=False)
+        for ax, g in zip(axes[:, 0], strategies):
+            res = results[(s.name, g.name)]
+            tr = res.get("trace")
+            if tr:
+                ax.plot(tr["time"], tr["bit_speed"], color="C3", lw=0.8, label="bit")
+                ax.plot(tr["time"], tr["top_drive_speed"], color="C0", lw=0.8, label="top drive")
+                ax.plot(tr["time"], tr["setpoint"], "k--", lw=0.6, label="target")
+            ssi = (res.get("kpis") or {}).get("ssi")
+            ax.set_title(f"{g.name}: SSI {_fmt(ssi)}" if tr else f"{g.name}: {res.get('error', 'no trace')}",
+                         fontsize=8, loc="left")
+            ax.set_ylabel("rad/s", fontsize=8)
+            ax.tick_params(labelsize=7)
+        axes[0, 0].legend(loc="upper right", fontsize=7, ncol=3)
+        axes[-1, 0].set_xlabel("time [s]")
+        fig.suptitle(f"{s.name}: {s.description}", fontsize=9)
+        fig.tight_layout()
+        fig.savefig(out / f"traces_{s.name}.png", dpi=100)
+        plt.close(fig)
+    # KPI heat map: SSI (strategies x scenarios), annotated.
+    M = np.full((len(strategies), len(scenarios)), np.nan)
+    for i, g in enumerate(strategies):
+        for j, s in enumerate(scenarios):
+            v = (results[(s.name, g.name)].get("kpis") or {}).get("ssi")
+            M[i, j] = np.nan if v is None else v
+    fig, ax = plt.subplots(figsize=(1.3 * len(scenarios) + 3, 0.5 * len(strategies) + 2))
+    im = ax.imshow(np.minimum(M, 1.5), cmap="RdYlGn_r", vmin=0, vmax=1.5, aspect="auto")
+    ax.set_xticks(range(len(scenarios)), [s.name for s in scenarios], rotation=30, ha="right", fontsize=8)
+    ax.set_yticks(range(len(strategies)), [g.name for g in strategies], fontsize=8)
+    for i in range(M.shape[0]):
+        for j in range(M.shape[1]):
+            ax.text(j, i, "-" if math.isnan(M[i, j]) else f"{M[i, j]:.2f}", ha="center", va="center", fontsize=7)
+    fig.colorbar(im, ax=ax, label=f"SSI (free below {FREE_SSI})")
+    ax.set_title("stick-slip index, strategies x scenarios", fontsize=9)
+    fig.tight_layout()
+    fig.savefig(out / "kpi_heatmap.png", dpi=110)
+    plt.close(fig)

@@ -1,0 +1,62 @@
+"""`stickslip benchmark`: strategies x scenarios, KPIs and a report (studies/benchmark.py)."""
+
+from __future__ import annotations
+
+import time
+
+from .common import print_json
+
+
+def add_sweep_options(p) -> None:
+    """--workers, --scheduler, --no-progress, --fresh: how a sweep runs (studies/sweep.py)."""
+    p.add_argument("--workers", type=int, default=None, metavar="N",
+                   help="local worker processes (default: one per core)")
+    p.add_argument("--scheduler", metavar="ADDRESS",
+                   help="run the cases on a Dask distributed cluster at ADDRESS (e.g. tcp://127.0.0.1:8786)")
+    p.add_argument("--no-progress", action="store_true", help="no progress bar")
+    p.add_argument("--fresh", action="store_true",
+                   help="run every case again (default: skip the cases already done in --out)")
+
+
+def register(sub) -> None:
+    p = sub.add_parser("benchmark", help="oscillator-only against controller-assisted mitigation: strategies x "
+                                         "scenarios, KPIs and a report",
+                       description="Without arguments: the quick headline run, the severe start-up (one-way "
+                                   "coupled) for every strategy this installation has (a few minutes on 2 cores). "
+                                   "The report goes to --out (default ./out/benchmark): benchmark.md, .json, .csv, "
+                                   ".nc and figures. A second run skips the cases already done there.")
+    p.add_argument("--scenarios", nargs="+", metavar="NAME|FILE",
+                   help="scenario names of the library (studies/scenarios), .toml files, or 'all' "
+                        "(default: startup-severe)")
+    p.add_argument("--strategies", nargs="+", metavar="NAME", help="strategy names (default: all available)")
+    p.add_argument("--strategy-file", metavar="FILE", help="a TOML file of [strategy.NAME] tables")
+    p.add_argument("--out", default="out/benchmark", metavar="DIR", help="report directory (default: out/benchmark)")
+    p.add_argument("--json", action="store_true", help="print the report as JSON")
+    add_sweep_options(p)
+    p.set_defaults(func=run)
+
+
+def run(args) -> int:
+    from studies.benchmark import resolve_scenarios, resolve_strategies, run_benchmark
+    check_sweep_options(args)
+    scenarios = resolve_scenarios(args.scenarios)
+    strategies = resolve_strategies(args.strategies, args.strategy_file)
+    start = time.perf_counter()
+    report = run_benchmark(scenarios, strategies, args.out, workers=args.workers, scheduler=args.scheduler,
+                           progress=not args.no_progress and not args.json, resume=not args.fresh)
+    report["wall_time_s"] = time.perf_counter() - start
+    if args.json:
+        print_json(report)
+        return 0
+    text = open(f"{args.out}/benchmark.md").read()
+    head = text.split("\n## ", 2)
+    print("\n## ".join(head[:2]).strip())
+    print(f"\n{len(scenarios)} scenario(s) x {len(strategies)} strategies: {report['ran']} run, "
+          f"{report['skipped_done']} already done, {report['failed_runs']} failed; {report['wall_time_s']:.1f} s. "
+          f"Report in {args.out}/benchmark.md")
+    return 0
+
+
+def check_sweep_options(args) -> None:
+    if args.workers is not None and args.workers < 1:
+        raise ValueError(f"--workers {args.workers}: must be >= 1")

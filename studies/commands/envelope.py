@@ -1,0 +1,53 @@
+"""`stickslip envelope`: the share of a WOB x rpm grid free of stick-slip from start-up, per strategy."""
+
+from __future__ import annotations
+
+from .benchmark import add_sweep_options, check_sweep_options
+from .common import print_json
+
+
+def register(sub) -> None:
+    p = sub.add_parser("envelope", help="maps of the WOB x rpm grid free of stick-slip (SSI < 0.2 from start-up), "
+                                        "per strategy",
+                       description="Each grid point is a start-up from rest (--duration, 100 s) with the strategy's "
+                                   "controller tuned once at the severe case (220 kN, 12.57 rad/s). Default: the "
+                                   "torsion-only plant, 50-300 kN x 40-180 rpm (6 x 8 points), strategies open-loop "
+                                   "and softspeed, report in ./out/envelope.")
+    p.add_argument("--strategies", nargs="+", metavar="NAME", default=["open-loop", "softspeed"],
+                   help="strategy names (default: open-loop softspeed); 'all' for every available one")
+    p.add_argument("--strategy-file", metavar="FILE", help="a TOML file of [strategy.NAME] tables")
+    p.add_argument("--wob-range", default="50e3:300e3:6", metavar="MIN:MAX:N",
+                   help="WOB grid [N] (default 50e3:300e3:6)")
+    p.add_argument("--rpm-range", default="40:180:8", metavar="MIN:MAX:N",
+                   help="speed-target grid [rpm] (default 40:180:8)")
+    p.add_argument("--coupling", choices=("none", "one-way", "two-way"), default="none",
+                   help="plant coupling (default: none, torsion only)")
+    p.add_argument("--duration", type=float, default=100.0, metavar="S", help="run length per point [s] (100)")
+    p.add_argument("--out", default="out/envelope", metavar="DIR", help="report directory (default: out/envelope)")
+    p.add_argument("--json", action="store_true", help="print free_share and the SSI grid as JSON")
+    add_sweep_options(p)
+    p.set_defaults(func=run)
+
+
+def run(args) -> int:
+    from studies.benchmark import resolve_strategies
+    from studies.envelope import parse_range, run_envelope
+    check_sweep_options(args)
+    if not args.duration > 10:
+        raise ValueError(f"--duration {args.duration:g} s: must be > 10 s (the KPIs use the last 30 %)")
+    wob = parse_range(args.wob_range, "wob-range", "N", 0.0, 1.2e6)
+    rpm = parse_range(args.rpm_range, "rpm-range", "rpm", 1.0, 240.0)
+    strategies = resolve_strategies(args.strategies, args.strategy_file)
+    report = run_envelope(strategies, args.out, wob_range=wob, rpm_range=rpm, coupling=args.coupling,
+                          duration=args.duration, workers=args.workers, scheduler=args.scheduler,
+                          progress=not args.no_progress and not args.json, resume=not args.fresh)
+    if args.json:
+        print_json(report)
+        return 0
+    print(f"stickslip envelope: {len(report['wob_N'])} x {len(report['rpm'])} grid, {args.coupling} coupling, "
+          f"{args.duration:g} s from rest; free = SSI < {report['free_ssi']}")
+    for name, share in report["free_share"].items():
+        print(f"  {name:<24} {100 * share:5.1f} % free")
+    print(f"  {report['ran']} run, {report['skipped_done']} already done, {report['wall_time_s']:.1f} s; "
+          f"maps and envelope.nc in {args.out}")
+    return 0

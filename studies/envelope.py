@@ -1,0 +1,153 @@
+"""Envelope maps: the share of a WOB x rpm grid that is free of stick-slip from start-up, per strategy.
+
+``stickslip envelope [--strategies ...] [--wob-range MIN:MAX:N] [--rpm-range MIN:MAX:N] [--out DIR] [--json]``.
+
+Each grid point is a start-up from rest (100 s by default) on the torsion-only plant (``--coupling``
+changes it) with the strategy's controller tuned once at the design point (the paper's severe case,
+220 kN at 12.57 rad/s, as a rig tunes its loop once); a point is free when the SSI over the last
+30 s is below 0.2.  The cases run through the sweep engine (parallel, resumable); the result is an
+xarray dataset ``envelope.nc`` (dims ``strategy``, ``wob``, ``rpm``), ``envelope.json`` (``free_share``
+per strategy and the SSI grid) and one map per strategy (``envelope_<strategy>.png``).
+"""
+
+from __future__ import annotations
+
+import json
+import math
+from dataclasses import replace
+from pathlib import Path
+from typing import Sequence
+
+import numpy as np
+
+from toolbox.parameters import seed001
+from toolbox.serialization import jsonable
+
+from .benchmark import FREE_SSI
+from .scenarios import Scenario, Strategy, case_for
+from .sweep import SweepCase, case_key, run_sweep
+
+__all__ = ["envelope_case", "run_envelope", "parse_range", "DEFAULT_WOB_RANGE", "DEFAULT_RPM_RANGE"]
+
+RPM = math.pi / 30.0
+DEFAULT_WOB_RANGE = (50e3, 300e3, 6)     # N: 50, 100, ..., 300 kN
+DEFAULT_RPM_RANGE = (40.0, 180.0, 8)     # rpm: 40, 60, ..., 180
+
+
+def parse_range(text: str, name: str, unit: str, lo_limit: float, hi_limit: float) -> tuple[float, float, int]:
+    """``"MIN:MAX:N"`` -> (min, max, n), checked against the physical range [lo_limit, hi_limit] of the unit."""
+    parts = text.split(":")
+    try:
+        if len(parts) != 3:
+            raise ValueError
+        lo, hi, n = float(parts[0]), float(parts[1]), int(parts[2])
+    except ValueError:
+        raise ValueError(f"--{name} {text!r}: expected MIN:MAX:N ({unit}), e.g. "
+                         f"{'50e3:300e3:6' if unit == 'N' else '40:180:8'}") from None
+    if not (math.isfinite(lo) and math.isfinite(hi)) or n < 1 or (n > 1 and hi <= lo) or lo < 0:
+        raise ValueError(f"--{name} {text!r}: need 0 <= MIN < MAX and N >= 1")
+    if unit == "N" and hi < 1000:
+        raise ValueError(f"--{name} {text!r}: a WOB below 1 kN; the flag is in newtons (did you mean kN x 1e3, "
+                         f"e.g. {lo:g}e3:{hi:g}e3:{n}?)")
+    if lo < lo_limit or hi > hi_limit:
+        raise ValueError(f"--{name} {text!r}: outside [{lo_limit:g}, {hi_limit:g}] {unit}")
+    if n > 400:
+        raise ValueError(f"--{name} {text!r}: at most 400 points per axis")
+    return lo, hi, n
+
+
+def envelope_case(payload: tuple[Scenario, Strategy]) -> dict:
+    """One grid point: start-up from rest, SSI over the last 30 %."""
+    from toolbox.metrics import closed_loop_metrics
+
+    from .closed_loop_study import run_case
+    scenario, strategy = payload
+    design = seed001()
+    case = case_for(scenario, strategy, design_params=design.replace(flow_rate=scenario.plant_parameters()["flow_rate"]))
+    outcome = run_case(case)
+    k = closed_loop_metrics(outcome.result)
+    return {"status": outcome.result.status, "message": outcome.result.message, "ssi": k["ssi"],
+            "stick_fraction_creep": k["stick_fraction_creep"], "mean_bit_speed": k["mean_bit_speed"],
+            "bit_speed_error": k["bit_speed_error"], "peak_motor_torque_run": k["peak_motor_torque_run"],
+            "motor_torque_limited_samples": k["motor_torque_limited_samples"], "fallback_steps": k["fallback_steps"],
+            "wall_time_s": outcome.summary["wall_time_s"]}
+
+
+def run_envelope(strategies: Sequence[Strategy], out_dir: str | Path, *, wob_range=DEFAULT_WOB_RANGE,
+                 rpm_range=DEFAULT_RPM_RANGE, coupling: str = "none", duration: float = 100.0,
+                 workers: int | None = None, scheduler: str | None = None, progress: bool = True,
+                 resume: bool = True, figures: bool = True) -> dict:
+    """Run the grid for every strategy and write the dataset, the JSON and the maps."""
+    wobs = np.linspace(*wob_range[:2], wob_range[2])
+    rpms = np.linspace(*rpm_range[:2], rpm_range[2])
+    base = Scenario(name="envelope", description="start-up from rest", duration=duration, wob=220e3,
+                    speed=12.57, coupling=coupling)
+    cases = []
+    for g in strategies:
+        for w in wobs:
+            for r in rpms:
+                s = replace(base, name=f"envelope-{w / 1e3:g}kN-{r:g}rpm", wob=float(w), speed=float(r) * RPM)
+                cases.append(SweepCase(case_key("env", g.name, f"{w / 1e3:g}kN", f"{r:g}rpm", coupling, duration,
+                                                g.as_dict()),
+                                       {"strategy": g.name, "wob": float(w), "rpm": float(r)}, (s, g)))
+    out = Path(out_dir)
+    sweep = run_sweep(cases, envelope_case, out, workers=workers, scheduler=scheduler, progress=progress,
+                      desc="envelope", resume=resume)
+    ssi = np.full((len(strategies), len(wobs), len(rpms)), np.nan)
+    status = np.empty(ssi.shape, dtype=object)
+    for c in cases:
+        i = [g.name for g in strategies].index(c.labels["strategy"])
+        j = int(np.argmin(np.abs(wobs - c.labels["wob"])))
+        k = int(np.argmin(np.abs(rpms - c.labels["rpm"])))
+        res = sweep.results[c.key]
+        status[i, j, k] = res.get("status")
+        v = res.get("ssi")
+        ssi[i, j, k] = np.nan if v is None or res.get("status") == "failed" else v
+    free = ssi < FREE_SSI
+    report = {
+        "free_ssi": FREE_SSI, "coupling": coupling, "duration_s": duration,
+        "wob_N": wobs.tolist(), "rpm": rpms.tolist(), "strategies": [g.name for g in strategies],
+        "free_share": {g.name: float(np.mean(free[i])) for i, g in enumerate(strategies)},
+        "ssi": {g.name: ssi[i].tolist() for i, g in enumerate(strategies)},
+        "failed_points": {g.name: [[float(wobs[j]), float(rpms[k])] for j in range(len(wobs)) for k in range(len(rpms))
+                                   if status[i, j, k] != "completed"] for i, g in enumerate(strategies)},
+        "ran": sweep.ran, "skipped_done": sweep.skipped, "wall_time_s": sweep.wall_time_s,
+    }
+    out.mkdir(parents=True, exist_ok=True)
+    (out / "envelope.json").write_text(json.dumps(jsonable(report), indent=2, allow_nan=False))
+    import xarray as xr
+    ds = xr.Dataset({"ssi": (("strategy", "wob", "rpm"), ssi), "free": (("strategy", "wob", "rpm"), free.astype(np.int8))},
+                    coords={"strategy": [g.name for g in strategies], "wob": wobs, "rpm": rpms},
+                    attrs={"title": "stickslip envelope: SSI from start-up", "free_ssi": FREE_SSI,
+                           "wob_units": "N", "rpm_units": "rev/min", "coupling": coupling})
+    ds.to_netcdf(out / "envelope.nc", engine="scipy")
+    if figures:
+        _maps(out, strategies, wobs, rpms, ssi, report["free_share"])
+    return report
+
+
+def _maps(out: Path, strategies, wobs, rpms, ssi, shares) -> None:
+    import matplotlib
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+    for i, g in enumerate(strategies):
+        fig, ax = plt.subplots(figsize=(6.4, 4.6))
+        im = ax.pcolormesh(rpms, wobs / 1e3, np.minimum(ssi[i], 1.5), cmap="RdYlGn_r", vmin=0, vmax=1.5,
+                           shading="nearest")
+        if len(wobs) > 1 and len(rpms) > 1 and np.isfinite(ssi[i]).any():
+            cs = ax.contour(rpms, wobs / 1e3, np.nan_to_num(ssi[i], nan=2.0), levels=[FREE_SSI], colors="k",
+                            linewidths=1.0)
+            ax.clabel(cs, fmt={FREE_SSI: f"SSI {FREE_SSI}"}, fontsize=7)
+        for j, w in enumerate(wobs):
+            for k, r in enumerate(rpms):
+                v = ssi[i, j, k]
+                ax.text(r, w / 1e3, "x" if math.isnan(v) else f"{v:.2f}", ha="center", va="center", fontsize=6)
+        ax.set_xlabel("top-drive speed target [rpm]")
+        ax.set_ylabel("WOB [kN]")
+        top = ax.secondary_xaxis("top", functions=(lambda r: r * RPM, lambda w: w / RPM))
+        top.set_xlabel("[rad/s]")
+        fig.colorbar(im, ax=ax, label=f"SSI from start-up (free below {FREE_SSI})")
+        ax.set_title(f"{g.name}: {100 * shares[g.name]:.0f} % of the grid free of stick-slip", fontsize=9)
+        fig.tight_layout()
+        fig.savefig(out / f"envelope_{g.name}.png", dpi=110)
+        plt.close(fig)

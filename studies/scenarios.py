@@ -1,0 +1,347 @@
+"""Scenarios and strategies: TOML files loaded into validated dataclasses.
+
+A **scenario** is what happens to the rig (operating point, plant structure, parameter events,
+set-point changes, rig settings); a **strategy** is who fights stick-slip (a controller, an
+estimator, the oscillator's flow and size).  The benchmark runs every strategy on every scenario
+through :func:`studies.closed_loop_study.run_case`; neither holds code.
+
+Scenario file (SI units; rpm where the key says so)::
+
+    name = "wob-step"
+    description = "WOB step 160 -> 260 kN at 40 s"
+    duration = 100.0            # s
+    wob = 160e3                 # N
+    rpm = 120.0                 # or: speed = 12.57 (rad/s)
+    coupling = "one-way"        # none | one-way | two-way
+    string_elements = 1
+    bit_rock = "tucker-wang"    # or stribeck
+    seed = 0
+    window = 30.0               # s: the KPI window at the end (default 30 % of the duration)
+
+    [parameters]                # plant parameters at t = 0, by their `stickslip params` names
+    b0 = 0.0239
+
+    [rig]                       # rig parameters (toolbox/rig.py names)
+    speed_noise = 0.01
+
+    [[events]]                  # parameter changes during the run (not announced to controllers)
+    t = 40.0
+    set = { wob = 260e3 }
+
+    [[setpoint]]                # the driller's speed target, piecewise constant
+    t = 50.0
+    rpm = 60.0
+
+An unknown key or a bad value is refused with the file, the key and the reason
+(:class:`ScenarioError`).  Strategy files hold ``[strategy.NAME]`` tables with ``controller``,
+``estimator``, ``flow_lps``, ``tool_scale``, ``oscillator``, ``description`` and ``options``.
+"""
+
+from __future__ import annotations
+
+import bisect
+import math
+import tomllib
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+from toolbox.closed_loop import ParameterEvent
+from toolbox.model import COUPLINGS
+from toolbox.parameters import ParameterError, PlantParameters, get_preset
+from toolbox.rig import RigParameters
+
+from .closed_loop_study import ClosedLoopCase
+
+__all__ = ["ScenarioError", "Scenario", "Strategy", "PiecewiseConstant", "load_scenario", "load_strategies",
+           "scenario_library", "strategy_library", "SCENARIO_DIR", "case_for"]
+
+SCENARIO_DIR = Path(__file__).parent / "scenarios"
+STRATEGY_FILE = Path(__file__).parent / "strategies.toml"
+RPM = math.pi / 30.0
+
+
+class ScenarioError(ValueError):
+    """A scenario or strategy file is invalid: the message names the file, the key and the reason."""
+
+
+class PiecewiseConstant:
+    """``f(t)`` = the value of the last breakpoint at or before ``t`` (picklable, for set-point schedules)."""
+
+    def __init__(self, times, values):
+        pairs = sorted(zip(map(float, times), map(float, values)))
+        self.times = [p[0] for p in pairs]
+        self.values = [p[1] for p in pairs]
+
+    def __call__(self, t: float) -> float:
+        i = bisect.bisect_right(self.times, t + 1e-12) - 1
+        return self.values[max(i, 0)]
+
+    def __repr__(self) -> str:
+        return f"PiecewiseConstant({self.times}, {self.values})"
+
+
+@dataclass(frozen=True)
+class Scenario:
+    """A validated scenario (see the module notes for the file format)."""
+
+    name: str
+    description: str
+    duration: float
+    wob: float
+    speed: float
+    coupling: str = "one-way"
+    string_elements: int = 1
+    bit_rock: str = "tucker-wang"
+    seed: int = 0
+    window: float | None = None
+    parameters: dict = field(default_factory=dict)
+    rig: dict = field(default_factory=dict)
+    events: tuple = ()
+    setpoints: tuple = ()              # ((t, rad/s), ...)
+    source: str = ""
+
+    def plant_parameters(self, preset: str = "seed001") -> PlantParameters:
+        return get_preset(preset).replace(**{**self.parameters, "wob": self.wob, "surface_speed": self.speed})
+
+    def rig_parameters(self) -> RigParameters:
+        return RigParameters().replace(**self.rig) if self.rig else RigParameters()
+
+    def speed_setpoint(self):
+        if not self.setpoints:
+            return None
+        times = [0.0] + [t for t, _ in self.setpoints]
+        values = [self.speed] + [v for _, v in self.setpoints]
+        return PiecewiseConstant(times, values)
+
+    def as_dict(self) -> dict:
+        return {"name": self.name, "description": self.description, "duration": self.duration, "wob": self.wob,
+                "speed": self.speed, "coupling": self.coupling, "string_elements": self.string_elements,
+                "bit_rock": self.bit_rock, "seed": self.seed, "window": self.window, "parameters": self.parameters,
+                "rig": self.rig, "events": [{"t": e.t, "set": dict(e.changes)} for e in self.events],
+                "setpoints": [list(s) for s in self.setpoints], "source": self.source}
+
+
+_SCENARIO_KEYS = {"name", "description", "duration", "wob", "rpm", "speed", "coupling", "string_elements", "bit_rock",
+                  "seed", "window", "parameters", "rig", "events", "setpoint"}
+
+
+def _number(where: str, key: str, value: Any, *, positive: bool = False, nonnegative: bool = False) -> float:
+    if isinstance(value, bool) or not isinstance(value, (int, float)):
+        raise ScenarioError(f"{where}: '{key}' = {value!r}: expected a number")
+    v = float(value)
+    if not math.isfinite(v):
+        raise ScenarioError(f"{where}: '{key}' = {value!r}: must be finite")
+    if positive and v <= 0:
+        raise ScenarioError(f"{where}: '{key}' = {value!r}: must be > 0")
+    if nonnegative and v < 0:
+        raise ScenarioError(f"{where}: '{key}' = {value!r}: must be >= 0")
+    return v
+
+
+def scenario_from_dict(data: dict, where: str = "<scenario>") -> Scenario:
+    """Validate a scenario table (the parsed TOML); ``where`` names the file in messages."""
+    unknown = sorted(set(data) - _SCENARIO_KEYS)
+    if unknown:
+        raise ScenarioError(f"{where}: unknown key '{unknown[0]}' (known: {', '.join(sorted(_SCENARIO_KEYS))})")
+    for key in ("name", "duration", "wob"):
+        if key not in data:
+            raise ScenarioError(f"{where}: missing key '{key}'")
+    name = data["name"]
+    if not isinstance(name, str) or not name or any(c.isspace() for c in name):
+        raise ScenarioError(f"{where}: 'name' = {name!r}: must be a non-empty word")
+    if ("rpm" in data) == ("speed" in data):
+        raise ScenarioError(f"{where}: give exactly one of 'rpm' [rev/min] and 'speed' [rad/s]")
+    speed = (_number(where, "rpm", data["rpm"], positive=True) * RPM if "rpm" in data
+             else _number(where, "speed", data["speed"], positive=True))
+    if speed > 30.0:
+        raise ScenarioError(f"{where}: a top-drive speed of {speed:g} rad/s ({speed / RPM:g} rpm) is beyond any rig "
+                            "(did you give rpm as 'speed'?)")
+    duration = _number(where, "duration", data["duration"], positive=True)
+    wob = _number(where, "wob", data["wob"], nonnegative=True)
+    if 0 < wob < 1000:
+        raise ScenarioError(f"{where}: 'wob' = {wob:g} N is below 1 kN (the key is in newtons: did you mean {wob:g}e3?)")
+    coupling = data.get("coupling", "one-way")
+    if coupling not in COUPLINGS:
+        raise ScenarioError(f"{where}: 'coupling' = {coupling!r}: must be one of {', '.join(COUPLINGS)}")
+    bit_rock = data.get("bit_rock", "tucker-wang")
+    if bit_rock not in ("tucker-wang", "stribeck"):
+        raise ScenarioError(f"{where}: 'bit_rock' = {bit_rock!r}: must be 'tucker-wang' or 'stribeck'")
+    n = data.get("string_elements", 1)
+    if isinstance(n, bool) or not isinstance(n, int) or n < 1:
+        raise ScenarioError(f"{where}: 'string_elements' = {n!r}: must be an integer >= 1")
+    seed = data.get("seed", 0)
+    if isinstance(seed, bool) or not isinstance(seed, int) or seed < 0:
+        raise ScenarioError(f"{where}: 'seed' = {seed!r}: must be an integer >= 0")
+    window = data.get("window")
+    if window is not None:
+        window = _number(where, "window", window, positive=True)
+        if window > duration:
+            raise ScenarioError(f"{where}: 'window' = {window:g} s: must be <= 'duration' = {duration:g} s")
+    params = data.get("parameters", {})
+    rig = data.get("rig", {})
+    for table, label in ((params, "parameters"), (rig, "rig")):
+        if not isinstance(table, dict):
+            raise ScenarioError(f"{where}: '{label}' must be a table")
+        for k, v in table.items():
+            _number(where, f"{label}.{k}", v)
+    try:
+        base = get_preset("seed001").replace(**{**params, "wob": wob, "surface_speed": speed})
+    except ParameterError as err:
+        raise ScenarioError(f"{where}: [parameters]: {err}") from None
+    try:
+        RigParameters().replace(**rig)
+    except ParameterError as err:
+        raise ScenarioError(f"{where}: [rig]: {err}") from None
+    events = []
+    current = base
+    raw_events = data.get("events", [])
+    if not isinstance(raw_events, list):
+        raise ScenarioError(f"{where}: 'events' must be an array of tables ([[events]])")
+    for i, ev in enumerate(sorted(raw_events, key=lambda e: e.get("t", 0.0) if isinstance(e, dict) else 0.0)):
+        label = f"events[{i}]"
+        if not isinstance(ev, dict) or set(ev) - {"t", "set"} or "t" not in ev or "set" not in ev:
+            raise ScenarioError(f"{where}: '{label}' must be a table with exactly 't' and 'set'")
+        t = _number(where, f"{label}.t", ev["t"], nonnegative=True)
+        if t >= duration:
+            raise ScenarioError(f"{where}: '{label}.t' = {t:g} s: must be < 'duration' = {duration:g} s")
+        changes = ev["set"]
+        if not isinstance(changes, dict) or not changes:
+            raise ScenarioError(f"{where}: '{label}.set' must be a non-empty table of parameter = value")
+        for k, v in changes.items():
+            _number(where, f"{label}.set.{k}", v)
+        try:
+            current = current.replace(**changes)
+        except ParameterError as err:
+            raise ScenarioError(f"{where}: '{label}.set': {err}") from None
+        events.append(ParameterEvent(t, dict(changes)))
+    setpoints = []
+    raw_sp = data.get("setpoint", [])
+    if not isinstance(raw_sp, list):
+        raise ScenarioError(f"{where}: 'setpoint' must be an array of tables ([[setpoint]])")
+    for i, sp in enumerate(raw_sp):
+        label = f"setpoint[{i}]"
+        if not isinstance(sp, dict) or "t" not in sp or (("rpm" in sp) == ("speed" in sp)) or set(sp) - {"t", "rpm",
+                                                                                                          "speed"}:
+            raise ScenarioError(f"{where}: '{label}' must be a table with 't' and one of 'rpm', 'speed'")
+        t = _number(where, f"{label}.t", sp["t"], nonnegative=True)
+        v = (_number(where, f"{label}.rpm", sp["rpm"], positive=True) * RPM if "rpm" in sp
+             else _number(where, f"{label}.speed", sp["speed"], positive=True))
+        setpoints.append((t, v))
+    return Scenario(name=name, description=str(data.get("description", "")), duration=duration, wob=wob, speed=speed,
+                    coupling=coupling, string_elements=n, bit_rock=bit_rock, seed=seed, window=window,
+                    parameters=dict(params), rig=dict(rig), events=tuple(events), setpoints=tuple(sorted(setpoints)),
+                    source=where)
+
+
+def load_scenario(path: str | Path) -> Scenario:
+    """Read and validate a scenario file."""
+    path = Path(path)
+    return scenario_from_dict(_read_toml(path, "scenario"), str(path))
+
+
+def _read_toml(path: Path, kind: str) -> dict:
+    try:
+        return tomllib.loads(path.read_text())
+    except FileNotFoundError:
+        raise ScenarioError(f"{path}: no such {kind} file") from None
+    except tomllib.TOMLDecodeError as err:
+        raise ScenarioError(f"{path}: not valid TOML ({err})") from None
+
+
+def scenario_library() -> dict[str, Scenario]:
+    """The shipped scenarios (``studies/scenarios/*.toml``) by name."""
+    out = {}
+    for p in sorted(SCENARIO_DIR.glob("*.toml")):
+        s = load_scenario(p)
+        if s.name in out:
+            raise ScenarioError(f"{p}: scenario name '{s.name}' is used twice in the library")
+        out[s.name] = s
+    return out
+
+
+@dataclass(frozen=True)
+class Strategy:
+    """Who fights stick-slip: a controller, an estimator and the oscillator (flow, size)."""
+
+    name: str
+    controller: str
+    estimator: str = "none"
+    flow_lps: float | None = None
+    tool_scale: float = 1.0
+    oscillator: str = "pulses"
+    description: str = ""
+    options: dict = field(default_factory=dict)
+
+    def as_dict(self) -> dict:
+        return {"name": self.name, "controller": self.controller, "estimator": self.estimator,
+                "flow_lps": self.flow_lps, "tool_scale": self.tool_scale, "oscillator": self.oscillator,
+                "description": self.description, "options": dict(self.options)}
+
+
+_STRATEGY_KEYS = {"controller", "estimator", "flow_lps", "tool_scale", "oscillator", "description", "options"}
+
+
+def strategy_from_dict(name: str, data: dict, where: str = "<strategies>") -> Strategy:
+    from .closed_loop_study import controller_names, estimator_names
+    label = f"strategy.{name}"
+    unknown = sorted(set(data) - _STRATEGY_KEYS)
+    if unknown:
+        raise ScenarioError(f"{where}: '{label}': unknown key '{unknown[0]}' (known: {', '.join(sorted(_STRATEGY_KEYS))})")
+    if "controller" not in data:
+        raise ScenarioError(f"{where}: '{label}': missing key 'controller'")
+    if data["controller"] not in controller_names():
+        raise ScenarioError(f"{where}: '{label}.controller' = {data['controller']!r}: known controllers are "
+                            f"{', '.join(controller_names())}")
+    est = data.get("estimator", "none")
+    if est not in estimator_names():
+        raise ScenarioError(f"{where}: '{label}.estimator' = {est!r}: known estimators are {', '.join(estimator_names())}")
+    flow = data.get("flow_lps")
+    if flow is not None:
+        flow = _number(where, f"{label}.flow_lps", flow, nonnegative=True)
+        if flow > 200:
+            raise ScenarioError(f"{where}: '{label}.flow_lps' = {flow:g}: the key is in L/s; beyond any pump")
+    scale = _number(where, f"{label}.tool_scale", data.get("tool_scale", 1.0), positive=True)
+    osc = data.get("oscillator", "pulses")
+    if osc not in ("pulses", "averaged"):
+        raise ScenarioError(f"{where}: '{label}.oscillator' = {osc!r}: must be 'pulses' or 'averaged'")
+    options = data.get("options", {})
+    if not isinstance(options, dict):
+        raise ScenarioError(f"{where}: '{label}.options' must be a table")
+    return Strategy(name, data["controller"], est, flow, scale, osc, str(data.get("description", "")), dict(options))
+
+
+def load_strategies(path: str | Path = STRATEGY_FILE) -> dict[str, Strategy]:
+    """Strategies from a TOML file of ``[strategy.NAME]`` tables; those whose controller or estimator is not
+    built in this installation are left out of the shipped file (not of a user's file: there it is an error)."""
+    path = Path(path)
+    data = _read_toml(path, "strategy")
+    if set(data) - {"strategy"} or not isinstance(data.get("strategy"), dict):
+        raise ScenarioError(f"{path}: expected only [strategy.NAME] tables")
+    from .closed_loop_study import controller_names, estimator_names
+    shipped = path.resolve() == STRATEGY_FILE.resolve()
+    out = {}
+    for name, table in data["strategy"].items():
+        if shipped and (table.get("controller") not in controller_names()
+                        or table.get("estimator", "none") not in estimator_names()):
+            continue
+        out[name] = strategy_from_dict(name, table, str(path))
+    return out
+
+
+def strategy_library() -> dict[str, Strategy]:
+    return load_strategies(STRATEGY_FILE)
+
+
+def case_for(scenario: Scenario, strategy: Strategy, **overrides) -> ClosedLoopCase:
+    """The closed-loop case of ``strategy`` on ``scenario``; the controllers are tuned at the scenario's start."""
+    params = scenario.plant_parameters()
+    flow = None if strategy.flow_lps is None else strategy.flow_lps * 1e-3
+    kwargs = dict(controller=strategy.controller, estimator=strategy.estimator, params=params, rig=scenario.rig_parameters(),
+                  coupling=scenario.coupling, bit_rock=scenario.bit_rock, string_elements=scenario.string_elements,
+                  flow=flow, oscillator=strategy.oscillator if flow is not None else "off",
+                  tool_scale=strategy.tool_scale, duration=scenario.duration, seed=scenario.seed,
+                  events=scenario.events, speed_setpoint=scenario.speed_setpoint(),
+                  controller_options=dict(strategy.options), label=f"{scenario.name}/{strategy.name}")
+    kwargs.update(overrides)
+    return ClosedLoopCase(**kwargs)
