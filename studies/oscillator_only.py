@@ -60,6 +60,8 @@ def add_arguments(parser) -> None:
     parser.add_argument("--flows", default=",".join(f"{q:g}" for q in FLOWS_LPS),
                         help="comma-separated flows [L/s] (0,15,20,25,30,35)")
     parser.add_argument("--json", action="store_true", help="print the report as JSON")
+    from studies.commands.benchmark import add_sweep_options
+    add_sweep_options(parser)
 
 
 def _floats(text: str, name: str) -> tuple:
@@ -73,7 +75,9 @@ def _floats(text: str, name: str) -> tuple:
 
 
 def main(args) -> int:
+    from studies.commands.benchmark import check_sweep_options
     from studies.commands.common import print_json
+    check_sweep_options(args)
     laws = tuple(t.strip() for t in args.laws.split(",") if t.strip())
     for law in laws:
         if law not in LAWS:
@@ -91,7 +95,8 @@ def main(args) -> int:
         raise ValueError("--sensitivity-damping must be > 0")
     report = run(out_dir=out_dir, duration=args.duration, laws=laws, scales=scales, flows=flows,
                  validate=not args.no_validate, validate_duration=args.validate_duration,
-                 sensitivity=None if args.no_sensitivity else args.sensitivity_damping)
+                 sensitivity=None if args.no_sensitivity else args.sensitivity_damping,
+                 workers=args.workers, scheduler=args.scheduler, resume=not args.fresh)
     if args.json:
         print_json(report)
     else:
@@ -136,42 +141,64 @@ def slow_result(result, window_s: float):
     return dataclasses.replace(result, outputs=outputs)
 
 
-def run_cases(duration: float = 100.0, laws=LAWS, scales=SCALES, flows=FLOWS_LPS, progress=None) -> list[dict]:
-    """One pulse-resolved run per (law, scale, flow); flow 0 is run once per law (the tool is off).
+def _case(payload) -> dict:
+    """One pulse-resolved run (a case of the sweep engine): law, tool scale, flow [L/s], duration [s]."""
+    from toolbox.metrics import compute_metrics
+    law, scale, q, duration = payload
+    sim = _pulse_simulator(law, scale)
+    t = time.perf_counter()
+    result = sim.run(_params(q), duration)
+    wall = time.perf_counter() - t
+    period = float(_tool(scale).train_terms(max(q, 15.0) * 1e-3)["period"])
+    raw = compute_metrics(result, window_start=0.7 * duration)
+    m = compute_metrics(slow_result(result, period), window_start=0.7 * duration)
+    return {"law": law, "scale": scale, "flow_lps": q, "ssi": m.ssi,
+            "stick_fraction_creep": m.stick_fraction_creep, "stick_fraction": m.stick_fraction,
+            "stick_slip_period": m.stick_slip_period, "mean_bit_speed": m.mean_bit_speed,
+            "min_bit_speed": m.min_bit_speed, "max_bit_speed": m.max_bit_speed,
+            "ssi_raw": raw.ssi, "min_bit_speed_raw": raw.min_bit_speed,
+            "max_bit_speed_raw": raw.max_bit_speed, "stick_fraction_creep_raw": raw.stick_fraction_creep,
+            "wall_time_s": wall}
+
+
+_ROW_KEYS = ("law", "scale", "flow_lps", "ssi", "stick_fraction_creep", "stick_fraction", "stick_slip_period",
+             "mean_bit_speed", "min_bit_speed", "max_bit_speed", "ssi_raw", "min_bit_speed_raw", "max_bit_speed_raw",
+             "stick_fraction_creep_raw", "wall_time_s")
+
+
+def run_cases(duration: float = 100.0, laws=LAWS, scales=SCALES, flows=FLOWS_LPS, progress=None, *,
+              out_dir: Path | None = None, workers: int | None = None, scheduler: str | None = None,
+              resume: bool = True) -> list[dict]:
+    """One pulse-resolved run per (law, scale, flow), through the sweep engine (parallel, resumable in
+    ``out_dir``); flow 0 is run once per law (the tool is off) and copied to every scale.
 
     Metrics over the last 30 %: of the slow bit speed (moving average over one cycle; ``ssi``,
     ``stick_fraction*``, speeds) and, for the record, of the raw sampled bit speed (``*_raw``).
     """
-    from toolbox.metrics import compute_metrics
+    import tempfile
+
+    from studies.sweep import SweepCase, case_key, run_sweep
+    cases = []
+    for law in laws:
+        for scale in scales:
+            for q in flows:
+                if q == 0.0 and scale != scales[0]:
+                    continue
+                cases.append(SweepCase(case_key("osc", law, f"x{scale:g}", f"{q:g}lps", duration),
+                                       {"law": law, "scale": scale, "flow_lps": q}, (law, scale, q, duration)))
+    with tempfile.TemporaryDirectory() as tmp:
+        rep = run_sweep(cases, _case, out_dir if out_dir is not None else tmp, workers=workers, scheduler=scheduler,
+                        progress=progress is not None, desc="oscillator-only", resume=resume)
+    failed = [c for c in cases if rep.results[c.key].get("status") != "completed"]
+    if failed:
+        raise ValueError(f"case {failed[0].labels} failed: {rep.results[failed[0].key].get('error', '')}")
+    by_label = {(c.labels["law"], c.labels["scale"], c.labels["flow_lps"]): rep.results[c.key] for c in cases}
     rows = []
     for law in laws:
-        zero = None
         for scale in scales:
-            sim = _pulse_simulator(law, scale)
-            tool = _tool(scale)
             for q in flows:
-                if q == 0.0 and zero is not None:
-                    rows.append(dict(zero, scale=scale))
-                    continue
-                t = time.perf_counter()
-                result = sim.run(_params(q), duration)
-                wall = time.perf_counter() - t
-                period = float(tool.train_terms(max(q, 15.0) * 1e-3)["period"])
-                raw = compute_metrics(result, window_start=0.7 * duration)
-                m = compute_metrics(slow_result(result, period), window_start=0.7 * duration)
-                row = {"law": law, "scale": scale, "flow_lps": q, "ssi": m.ssi,
-                       "stick_fraction_creep": m.stick_fraction_creep, "stick_fraction": m.stick_fraction,
-                       "stick_slip_period": m.stick_slip_period, "mean_bit_speed": m.mean_bit_speed,
-                       "min_bit_speed": m.min_bit_speed, "max_bit_speed": m.max_bit_speed,
-                       "ssi_raw": raw.ssi, "min_bit_speed_raw": raw.min_bit_speed,
-                       "max_bit_speed_raw": raw.max_bit_speed, "stick_fraction_creep_raw": raw.stick_fraction_creep,
-                       "wall_time_s": wall}
-                rows.append(row)
-                if progress:
-                    progress(f"{law} x{scale:g} {q:g} L/s: slow SSI {m.ssi:.3f}, creep {m.stick_fraction_creep:.3f} "
-                             f"({wall:.1f} s)")
-                if q == 0.0:
-                    zero = row
+                res = by_label[(law, scales[0] if q == 0.0 else scale, q)]
+                rows.append(dict({k: res.get(k) for k in _ROW_KEYS}, scale=scale))
     return rows
 
 
@@ -283,14 +310,16 @@ def damping_sensitivity(damping: float = SENSITIVITY_DAMPING, duration: float = 
 
 
 def run(out_dir: Path | None = None, duration: float = 100.0, laws=LAWS, scales=SCALES, flows=FLOWS_LPS,
-        validate: bool = True, validate_duration: float = 10.0, sensitivity: float | None = None) -> dict:
+        validate: bool = True, validate_duration: float = 10.0, sensitivity: float | None = None,
+        workers: int | None = None, scheduler: str | None = None, resume: bool = True) -> dict:
     import sys
     start = time.perf_counter()
 
     def progress(text):
         print(f"[oscillator-only {time.perf_counter() - start:6.0f} s] {text}", file=sys.stderr, flush=True)
 
-    rows = run_cases(duration, laws, scales, flows, progress=progress)
+    rows = run_cases(duration, laws, scales, flows, progress=progress, out_dir=out_dir, workers=workers,
+                     scheduler=scheduler, resume=resume)
     report = {
         "case": "one-way, 220 kN @ 12.57 rad/s, from rest; bit below the tool (J 1 kg m^2, k 1e6 N m/rad, "
                 "c 1e4 N m s/rad); seed-000 oscillator, pulse-resolved",

@@ -40,12 +40,51 @@ def register(sub) -> None:
     p.add_argument("--no-sim", action="store_true", help="eigenvalue map only")
     p.add_argument("--out", default="out/map", help="output directory (default out/map)")
     p.add_argument("--json", action="store_true", help="print the maps as JSON")
+    from .benchmark import add_sweep_options
+    add_sweep_options(p)
     p.set_defaults(func=run)
+
+
+def _ssi_row(payload) -> dict:
+    """One WOB row of the simulated SSI map (a case of the sweep engine)."""
+    from toolbox.stability import simulated_ssi_map
+    params, wob, speed, duration, config, dt = payload
+    row = simulated_ssi_map(params, [wob], speed, duration=duration, model=config, dt=dt)
+    return {"ssi": row.ssi[0], "stick_fraction": row.stick_fraction[0], "period": row.period[0],
+            "max_bit_speed": row.max_bit_speed[0], "wall_time_s": row.wall_time}
+
+
+def _ssi_map_parallel(args, params, wob, speed, config, dt, out: Path):
+    """The SSI map, one sweep case per WOB row: parallel processes (or Dask), resumable in ``out``."""
+    import time
+
+    from studies.sweep import SweepCase, case_key, run_sweep
+    from toolbox.stability import SSIMap
+    params.replace(wob=float(wob.max()))  # validates the largest WOB (buckling) before any run
+    start = time.perf_counter()
+    cases = [SweepCase(case_key("map", f"{w:g}N", args.duration, speed.tolist(), config.coupling,
+                                config.string_elements, params.as_dict()), {"wob": float(w)},
+                       (params, float(w), speed, args.duration, config, dt)) for w in wob]
+    rep = run_sweep(cases, _ssi_row, out, workers=args.workers, scheduler=args.scheduler,
+                    progress=not args.no_progress and not args.json, desc="map", resume=not args.fresh)
+    failed = [c.labels["wob"] for c in cases if rep.results[c.key].get("status") != "completed"]
+    if failed:
+        raise ValueError(f"the SSI map failed at WOB {failed[0]:g} N: {rep.results[cases[0].key].get('error', '')}")
+
+    def grid(key):
+        return np.array([[np.nan if v is None else v for v in rep.results[c.key][key]] for c in cases], float)
+
+    return SSIMap(wob, speed, grid("ssi"), grid("stick_fraction"), grid("period"), grid("max_bit_speed"),
+                  float(args.duration), float(dt), 0.5, time.perf_counter() - start,
+                  {"coupling": config.coupling, "string_elements": config.string_elements, "top_drive": "speed"})
 
 
 def run(args) -> int:
     from toolbox.model import ModelConfig
-    from toolbox.stability import eigen_stability_map, plot_stability_maps, simulated_ssi_map
+
+    from .benchmark import check_sweep_options
+    check_sweep_options(args)
+    from toolbox.stability import eigen_stability_map, plot_stability_maps
     wob = _range(args.wob_range, "--wob-range")
     speed = _range(args.speed_range, "--speed-range")
     if wob.min() < 0 or speed.min() < 0:
@@ -62,9 +101,10 @@ def run(args) -> int:
                               model=ModelConfig(coupling="none", string_elements=args.elements))
     ssi = None
     if not args.no_sim:
-        ssi = simulated_ssi_map(params, wob, speed, duration=args.duration,
-                                model=ModelConfig(coupling=args.coupling, string_elements=args.elements),
-                                dt=0.01 if args.coupling == "none" else 1e-3)
+        out = Path(args.out)
+        ssi = _ssi_map_parallel(args, params, wob, speed,
+                                ModelConfig(coupling=args.coupling, string_elements=args.elements),
+                                0.01 if args.coupling == "none" else 1e-3, out)
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
     files = [str(eig.save(out / "eigen_map"))]
