@@ -38,8 +38,10 @@ __all__ = ["KPI_KEYS", "FREE_SSI", "benchmark_case", "run_benchmark", "resolve_s
 #: Stick-slip free: SSI (half peak-to-peak over mean) below this, over the KPI window.
 FREE_SSI = 0.2
 
-#: KPIs of every case (SI units; rpm/L/s only where named).
-KPI_KEYS = ("ssi", "ssi_peak_to_mean", "stick_fraction", "stick_fraction_creep", "bit_speed_error", "max_bit_speed",
+#: KPIs of every case (SI units; rpm/L/s only where named).  With the oscillator's pulses resolved, the
+#: bit-speed KPIs are those of the slow bit speed (averaged over one oscillator cycle); ``ssi_raw`` keeps
+#: the SSI of the sampled bit speed with its impact dither.
+KPI_KEYS = ("ssi", "ssi_raw", "ssi_peak_to_mean", "stick_fraction", "stick_fraction_creep", "bit_speed_error", "max_bit_speed",
             "mean_bit_speed", "peak_surface_torque", "peak_motor_torque", "peak_surface_torque_run",
             "peak_motor_torque_run", "top_drive_energy_J", "pump_energy_J", "mean_flow_lps",
             "controller_time_median_ms", "controller_time_p99_ms", "controller_time_max_ms", "fallback_steps",
@@ -55,12 +57,21 @@ def benchmark_case(payload: tuple[Scenario, Strategy]) -> dict:
     """Run one strategy on one scenario; KPIs over the scenario's window and a decimated trace."""
     from toolbox.metrics import closed_loop_metrics
 
-    from .closed_loop_study import run_case
+    from .closed_loop_study import run_case, slow_view
     scenario, strategy = payload
-    outcome = run_case(case_for(scenario, strategy))
+    case = case_for(scenario, strategy)
+    outcome = run_case(case)
     r = outcome.result
     window = scenario.window if scenario.window is not None else 0.3 * scenario.duration
     kpis = closed_loop_metrics(r, window_start=r.time[-1] - window)
+    slow = slow_view(r, case)
+    kpis["ssi_raw"] = kpis["ssi"]
+    if slow is not None:
+        # The oscillator's pulses resolved: stick-slip is judged on the slow (cycle-averaged) bit speed.
+        m = closed_loop_metrics(slow, window_start=r.time[-1] - window)
+        for key in ("ssi", "ssi_peak_to_mean", "stick_fraction", "stick_fraction_creep", "max_bit_speed",
+                    "mean_bit_speed", "bit_speed_error"):
+            kpis[key] = m[key]
     kpis["wall_time_s"] = outcome.summary["wall_time_s"]
     times = r.controller_time[np.isfinite(r.controller_time)]
     kpis["controller_time_p99_ms"] = float(np.percentile(times, 99) * 1e3) if times.size else None

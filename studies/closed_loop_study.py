@@ -24,7 +24,7 @@ from toolbox.parameters import PlantParameters, seed001
 from toolbox.rig import RigParameters
 from toolbox.serialization import jsonable
 
-__all__ = ["ClosedLoopCase", "CaseOutcome", "run_case", "make_controller", "make_estimator", "make_tool", "controller_names",
+__all__ = ["ClosedLoopCase", "CaseOutcome", "run_case", "slow_view", "make_controller", "make_estimator", "make_tool", "controller_names",
            "estimator_names", "write_outputs", "plot_closed_loop", "format_summary"]
 
 BASELINE_NAMES = ("stiff-pi", "softspeed", "ztorque", "oscillator-only")
@@ -187,6 +187,14 @@ def run_case(case: ClosedLoopCase, loop: ClosedLoop | None = None) -> CaseOutcom
                       controller_every=every, computation_delay=case.computation_delay,
                       speed_setpoint=case.speed_setpoint, events=tuple(case.events))
     summary = closed_loop_metrics(result)
+    slow = slow_view(result, case)
+    if slow is not None:
+        # Pulse-resolved plant: the stick-slip of the slow motion (bit speed averaged over one oscillator
+        # cycle), without the impacts' millisecond dither that the 10 ms samples catch at random phases.
+        m = closed_loop_metrics(slow)
+        summary.update({"ssi_slow": m["ssi"], "stick_fraction_slow": m["stick_fraction"],
+                        "stick_fraction_creep_slow": m["stick_fraction_creep"],
+                        "min_bit_speed_slow": m["min_bit_speed"], "max_bit_speed_slow": m["max_bit_speed"]})
     summary["wall_time_s"] = time.perf_counter() - start
     summary["flow_lps"] = None if case.flow is None else case.flow * 1e3
     summary["controller"] = case.controller
@@ -194,6 +202,16 @@ def run_case(case: ClosedLoopCase, loop: ClosedLoop | None = None) -> CaseOutcom
     ordered = {k: summary.get(k) for k in _KEY_ORDER}
     ordered.update({k: v for k, v in summary.items() if k not in ordered})
     return CaseOutcome(case, result, ordered, getattr(controller, "name", case.controller), loop.model.name)
+
+
+def slow_view(result: ClosedLoopResult, case: ClosedLoopCase) -> ClosedLoopResult | None:
+    """``result`` with the plant's ``bit_speed`` averaged over one oscillator cycle at the case's flow, for a
+    pulse-resolved plant at a positive flow; ``None`` otherwise."""
+    if case.flow is None or case.flow <= 0 or case.config().oscillator != "pulses":
+        return None
+    from studies.oscillator_only import slow_result
+    period = float(make_tool(case.tool_scale).train_terms(case.flow)["period"])
+    return dataclasses.replace(result, plant=slow_result(result.plant, period))
 
 
 _KEY_ORDER = ("ssi", "stick_fraction", "stick_fraction_creep", "mean_bit_speed", "bit_speed_error",
