@@ -9,8 +9,8 @@ A benchmark, not a test: the machine is shared and noisy, so every figure is the
   :class:`toolbox.simulation.Simulator` on the same 10 ms output grid (one CVODES call per 10 s).
 * ``open_loop_stepped_s``: the same, advanced sample by sample with ``make_step`` (the runner's
   plant stepping alone, without sensors, controller or logs).
-* ``ekf_update_us`` / ``mhe_step_ms``: median (and p99, max) time of one estimator update inside a
-  closed-loop run, when ``controllers.estimation`` exists.
+* ``ekf_update_us`` / ``mhe_step_ms``: median (and p99, max) time of one EKF update, and of one MHE
+  solve (it solves every few drive samples and propagates its EKF in between), inside a closed-loop run.
 """
 
 from __future__ import annotations
@@ -90,6 +90,11 @@ def run(duration: float = 100.0, repeats: int = 3) -> dict:
         timed = _Timed(make_estimator(name))
         loop.run(controller, min(duration, 30.0), estimator=timed)
         ts = np.asarray(timed.times[1:])
+        solves = getattr(timed.inner, "solve_times", None)
+        if name == "mhe" and solves:
+            # The MHE solves every few samples and propagates its EKF in between: time its solves.
+            ts = np.asarray(solves)
+            report["mhe_update_median_us"] = float(np.median(np.asarray(timed.times[1:])) * 1e6)
         key = "ekf_update_us" if name == "ekf" else f"{name}_step_ms"
         scale = 1e6 if name == "ekf" else 1e3
         report[key] = float(np.median(ts) * scale)
