@@ -60,13 +60,19 @@ def _variants():
             ("torsional only: averaged (rigid bit, MPC model)", torsional_averaged, False)]
 
 
-def run(repeats: int = 3, duration: float = DURATION) -> dict:
-    """Time each variant ``repeats`` times (best kept); returns a JSON-ready report."""
+def run(repeats: int = 3, duration: float = DURATION, progress: bool = False) -> dict:
+    """Time each variant ``repeats`` times (best kept) over ``duration`` simulated seconds; returns a
+    JSON-ready report.  ``progress`` shows a bar over the variants on standard error."""
+    import sys
+
+    from tqdm import tqdm
+
     from toolbox.metrics import compute_metrics
     from toolbox.parameters import seed001
     params = seed001().replace(flow_rate=FLOW)
     rows = []
-    for name, make, jit in _variants():
+    for name, make, jit in tqdm(_variants(), desc="bench oscillator", unit="variant", file=sys.stderr,
+                                disable=not progress, dynamic_ncols=True, leave=False):
         t0 = time.perf_counter()
         try:
             sim = make(jit)
@@ -91,7 +97,8 @@ def run(repeats: int = 3, duration: float = DURATION) -> dict:
     return {"case": "one-way, 220 kN @ 12.57 rad/s, oscillator seed000 at 30 L/s",
             "duration_s": duration, "repeats": repeats, "target_s": TARGET_S, "rows": rows,
             "best_pulse_resolved_s": best_pulse, "no_oscillator_s": floor,
-            "meets_target": None if best_pulse is None else bool(best_pulse <= TARGET_S)}
+            # the target is for 100 s of simulated time; a shorter or longer run is not judged against it
+            "meets_target": None if best_pulse is None or duration != DURATION else bool(best_pulse <= TARGET_S)}
 
 
 def format_report(report: dict) -> str:
@@ -104,7 +111,10 @@ def format_report(report: dict) -> str:
             continue
         ssi = "-" if r["ssi"] is None else f"{r['ssi']:.3f}"
         lines.append(f"  {r['name']:<40} {r['wall_time_s']:>9.2f} {r['build_s']:>9.2f} {r['nsteps']:>9} {ssi:>7}")
-    if report["best_pulse_resolved_s"] is not None:
+    if report["best_pulse_resolved_s"] is not None and report["meets_target"] is None:
+        lines.append(f"  pulse-resolved best {report['best_pulse_resolved_s']:.2f} s for {report['duration_s']:g} s "
+                     f"simulated (the {report['target_s']:g} s target is for {DURATION:g} s)")
+    elif report["best_pulse_resolved_s"] is not None:
         verdict = "meets" if report["meets_target"] else "MISSES"
         lines.append(f"  pulse-resolved best {report['best_pulse_resolved_s']:.2f} s: {verdict} the "
                      f"{report['target_s']:g} s target; the same case without the oscillator takes "

@@ -101,14 +101,19 @@ def _error(result, reference) -> float:
 
 
 def run(duration: float = 100.0, scipy_horizon: float = 10.0, repeats: int = 3, scipy: bool = True,
-        cases=BENCH_CASES) -> dict:
+        cases=BENCH_CASES, progress: bool = False) -> dict:
     """Run the benchmark; returns a JSON-ready report (times in s, errors in rad/s).
 
     The headline stickslip figure of a case is its fastest variant; scipy is matched to
-    that variant's error over the comparison horizon.
+    that variant's error over the comparison horizon.  ``progress`` shows a bar over the
+    cases on standard error.
     """
+    import sys
+
+    from tqdm import tqdm
     report = {"duration_s": duration, "scipy_horizon_s": scipy_horizon, "cases": []}
-    for case in cases:
+    for case in tqdm(cases, desc="bench simulate", unit="case", file=sys.stderr, disable=not progress,
+                     dynamic_ncols=True, leave=False):
         params = seed001().replace(wob=case.wob, surface_speed=case.surface_speed)
         model = build_model(ModelConfig(coupling=case.coupling))
         horizon = duration if case.coupling == "none" else min(scipy_horizon, duration)
@@ -129,7 +134,8 @@ def run(duration: float = 100.0, scipy_horizon: float = 10.0, repeats: int = 3, 
                                        "max_bit_speed_error_horizon": _error(res_h, reference)})
         ours = min(entry["stickslip"], key=lambda r: r["wall_s"])
         entry["headline"] = ours["variant"]
-        entry["target_met"] = None if case.target_s is None else bool(ours["wall_s"] <= case.target_s)
+        # the targets are for 100 s of simulated time
+        entry["target_met"] = None if case.target_s is None or duration != 100.0 else bool(ours["wall_s"] <= case.target_s)
         if scipy:
             runs = []
             for method, ladder in SCIPY_LADDER.items():
@@ -161,7 +167,7 @@ def format_report(report: dict) -> str:
              f"errors = max |bit speed - tight cvodes reference|"]
     for e in report["cases"]:
         lines.append("")
-        target = "" if e["target_s"] is None else \
+        target = "" if e["target_s"] is None or e["target_met"] is None else \
             f"  (target <= {e['target_s']:g} s: {'met' if e['target_met'] else 'NOT met'} by {e['headline']})"
         lines.append(f"{e['case']}{target}")
         for r in e["stickslip"]:

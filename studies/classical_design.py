@@ -83,11 +83,12 @@ class ClassicalDesignResult:
                 "softspeed": self.softspeed.as_dict(), "stiff_pi": self.stiff.as_dict(), "files": list(self.files)}
 
 
-def _evaluate(tuning: SpeedLoopTuning, plant, params: PlantParameters, sim: Simulator, duration: float) -> ControllerResult:
+def _evaluate(tuning: SpeedLoopTuning, plant, params: PlantParameters, sim: Simulator, duration: float,
+              progress: bool = False) -> ControllerResult:
     L = tuning.transfer_function() * plant.select(["motor_torque"], ["top_drive_speed"]).sys
     m = loop_margins(L).as_dict()
     zeta = least_damping(closed_loop_poles(plant, tuning.kp, tuning.ki))
-    res = sim.run(tuning.apply(params), duration)
+    res = sim.run(tuning.apply(params), duration, progress=progress)
     met = compute_metrics(res, stick_threshold=0.1, creep_threshold=0.5)
     mask = res.time >= met.window_start
     return ControllerResult(tuning, m, zeta, met.ssi, met.stick_fraction_creep, met.stick_fraction,
@@ -98,7 +99,7 @@ def _evaluate(tuning: SpeedLoopTuning, plant, params: PlantParameters, sim: Simu
 
 def run_classical_design(params: PlantParameters, out_dir: str | Path | None = None, *, string_elements: int = 1,
                          coupling: str = "none", duration: float = 100.0, rule: str = "max-damping",
-                         figures: bool = True) -> ClassicalDesignResult:
+                         figures: bool = True, progress: bool = False) -> ClassicalDesignResult:
     """Design, check and compare (see module docs).
 
     Parameters
@@ -116,14 +117,18 @@ def run_classical_design(params: PlantParameters, out_dir: str | Path | None = N
         Nonlinear run length from rest [s].
     rule : {"max-damping", "impedance"}
         SoftSpeed ``kp`` rule.
+    figures : bool
+        Write the figures (with ``out_dir``).
+    progress : bool
+        Progress bars of the nonlinear runs on standard error (shown for runs longer than 1 s).
     """
     plant = torque_plant(params, string_elements)
     soft = softspeed_tuning(params, string_elements, rule=rule)
     stiff = stiff_pi(params)
     model = model_for(ModelConfig(coupling=coupling, string_elements=string_elements, top_drive="speed-loop"))
     sim = Simulator(model, dt=1e-2 if coupling == "none" else 1e-3, rtol=1e-7)
-    r_soft = _evaluate(soft, plant, params, sim, duration)
-    r_stiff = _evaluate(stiff, plant, params, sim, duration)
+    r_soft = _evaluate(soft, plant, params, sim, duration, progress)
+    r_stiff = _evaluate(stiff, plant, params, sim, duration, progress)
     files: list[str] = []
     if out_dir is not None:
         out = Path(out_dir)
@@ -153,15 +158,11 @@ def _figures(plant, soft: ControllerResult, stiff: ControllerResult, out: Path) 
     labels = [f"{r.tuning.name}: kp={r.tuning.kp:.4g}, ki={r.tuning.ki:.4g}" for r in (soft, stiff)]
     omega = np.logspace(-2, 2.5, 1000)
     files = []
-    # Loop Bode with margins, one column per controller (python-control draws the margins).
-    fig, axes = plt.subplots(2, 2, figsize=(12, 6.5), sharex=True, squeeze=False)
-    for j, (L, lab) in enumerate(zip(loops, labels)):
-        resp = control.frequency_response(L, omega)
-        control.bode_plot(resp, ax=axes[:, j:j + 1], display_margins=True, label=lab, wrap_phase=True,
-                          title=f"loop L = C P ({lab})")
-    fig.tight_layout()
-    fig.savefig(out / "loop_bode.png", dpi=120)
-    plt.close(fig)
+    # Loop Bode, one column per controller: magnitude in dB, margins drawn and named (the torque-driven
+    # plant is open-loop unstable, so its loops have a *lower* gain margin).
+    from toolbox.frequency import loop_bode_figure
+    loop_bode_figure(loops, labels, out / "loop_bode.png", omega=omega,
+                     title="open loop L = C P (motor torque -> top-drive speed), linearised at the severe case")
     files.append(str(out / "loop_bode.png"))
     plt.figure(figsize=(6.5, 6))
     import warnings
@@ -186,7 +187,8 @@ def _time_traces(soft: ControllerResult, stiff: ControllerResult, out: Path, fil
     fig, axes = plt.subplots(4, 1, figsize=(10, 9), sharex=True)
     for r, style in ((stiff, "C3"), (soft, "C0")):
         res = r.result
-        lab = f"{r.tuning.name} (SSI {r.ssi:.2f})"
+        lab = (f"{r.tuning.name} (SSI {r.ssi:.3g}; peak surface torque after start-up "
+               f"{r.peak_surface_torque_window / 1e3:.1f} kN m)")
         axes[0].plot(res.time, res["bit_speed"], style, lw=0.9, label=lab)
         axes[1].plot(res.time, res["top_drive_speed"], style, lw=0.9)
         axes[2].plot(res.time, res["surface_torque"] / 1e3, style, lw=0.9)
@@ -195,9 +197,18 @@ def _time_traces(soft: ControllerResult, stiff: ControllerResult, out: Path, fil
                               "motor torque [kN m]")):
         ax.set_ylabel(lab)
         ax.grid(True, alpha=0.4)
-    axes[0].legend(loc="upper right")
-    axes[-1].set_xlabel("time [s]")
-    axes[0].set_title("nonlinear plant, start-up from rest, severe case")
+    for ax in axes[:2]:
+        rpm = ax.secondary_yaxis("right", functions=(lambda w: w * 30 / np.pi, lambda n: n * np.pi / 30))
+        rpm.set_ylabel("[rpm]")
+    window_start = soft.result.time[-1] * 0.7
+    for ax in axes:
+        ax.axvspan(window_start, soft.result.time[-1], color="0.9", zorder=0)
+    axes[0].legend(loc="upper right", fontsize=8)
+    axes[-1].set_xlabel("time [s] (shaded: the last 30 %, where the metrics are taken)")
+    P = soft.result.parameters
+    axes[0].set_title(f"nonlinear plant, start-up from rest, WOB {P['wob'] / 1e3:g} kN, target "
+                      f"{P['surface_speed']:.4g} rad/s ({P['surface_speed'] * 30 / np.pi:.4g} rpm), "
+                      f"coupling {soft.result.model.get('coupling', '')}")
     fig.tight_layout()
     fig.savefig(out / "time_traces.png", dpi=120)
     plt.close(fig)
@@ -211,15 +222,21 @@ def _time_traces(soft: ControllerResult, stiff: ControllerResult, out: Path, fil
 def add_arguments(parser) -> None:
     from studies.commands.common import add_plant_options, finite_float
     add_plant_options(parser)
+    parser.description = ("Tune a SoftSpeed-like PI on the exported linear model, show its loop margins and run it "
+                          "against a stiff PI on the nonlinear plant from rest. Defaults: torsion only "
+                          "(--coupling none), 220 kN at 12.57 rad/s, 100 s; writes into ./out/classical-design "
+                          "unless --out says otherwise.")
     for a in parser._actions:  # design on the torsional plant by default
         if a.dest == "coupling":
             a.default = "none"
-            a.help = "lateral-torsional coupling of the nonlinear runs (default: none)"
+            a.help = ("lateral-torsional coupling of the nonlinear runs (default: none, torsion only; "
+                      "`stickslip simulate` defaults to two-way)")
     parser.add_argument("--elements", type=int, default=1, help="string elements N (default 1: the pendulum)")
     parser.add_argument("--duration", type=finite_float, default=100.0, help="nonlinear run length [s] (default 100)")
     parser.add_argument("--rule", choices=("max-damping", "impedance"), default="max-damping",
                         help="SoftSpeed kp rule (default max-damping; impedance: kp = sqrt(k_t I_pipe))")
-    parser.add_argument("--out", default="out/classical-design", help="output directory")
+    parser.add_argument("--out", default="out/classical-design",
+                        help="output directory (default: ./out/classical-design)")
     parser.add_argument("--json", action="store_true", help="print the summary as JSON")
 
 
@@ -231,17 +248,35 @@ def main(args) -> int:
         raise ValueError(f"--duration {args.duration}: must be > 0")
     params = plant_parameters(args)
     res = run_classical_design(params, args.out, string_elements=args.elements, coupling=args.coupling,
-                               duration=args.duration, rule=args.rule)
+                               duration=args.duration, rule=args.rule, progress=True)
     if args.json:
         print_json(res.as_dict())
         return 0
-    print(f"operating point: WOB {params['wob'] / 1e3:g} kN, speed {params['surface_speed']:g} rad/s")
+    speed = params["surface_speed"]
+    print(f"operating point: WOB {params['wob'] / 1e3:g} kN, speed {speed:.4g} rad/s ({speed * 30 / np.pi:.4g} rpm), "
+          f"coupling {args.coupling}, {args.duration:g} s from rest; metrics over the last 30 %")
     for r in (res.softspeed, res.stiff):
         m = r.margins
-        ssi = "n/a" if r.ssi is None else f"{r.ssi:.3f}"
-        print(f"{r.tuning.name:<18} kp {r.tuning.kp:10.4g} N m s/rad  ki {r.tuning.ki:10.4g} N m/rad | "
-              f"GM {m['gain_margin_db']:.3g} dB  PM {m['phase_margin_deg']:.3g} deg  Ms^-1 "
-              f"{m['stability_margin']:.3g}  least zeta {r.closed_loop_least_damping:.3f} | SSI {ssi}  "
-              f"stick(<0.5) {r.stick_fraction_creep:.3f}  peak surface torque {r.peak_surface_torque / 1e3:.3g} kN m")
+        ssi = "n/a" if r.ssi is None else f"{r.ssi:.3g}"
+        print(f"{r.tuning.name}: kp {r.tuning.kp:.4g} N m s/rad, ki {r.tuning.ki:.4g} N m/rad")
+        print(f"  loop L = C P: {_gain_margin_text(m)}, PM {m['phase_margin_deg']:.3g} deg at "
+              f"{m['gain_crossover_rad_s']:.3g} rad/s, 1/Ms {m['stability_margin']:.3g}, least closed-loop "
+              f"damping {r.closed_loop_least_damping:.3f}")
+        print(f"  nonlinear run: SSI {ssi}, time below 0.5 rad/s (creep) {r.stick_fraction_creep:.3f}, "
+              f"peak surface torque after start-up {r.peak_surface_torque_window / 1e3:.3g} kN m "
+              f"(whole run, start-up included: {r.peak_surface_torque / 1e3:.3g} kN m)")
     print("files: " + ", ".join(res.files))
     return 0
+
+
+def _gain_margin_text(m: dict) -> str:
+    """The gain margins of a :meth:`toolbox.frequency.Margins.as_dict` record, named lower/upper, in dB."""
+    parts = []
+    if m.get("lower_gain_margin_db") is not None:
+        parts.append(f"lower GM {m['lower_gain_margin_db']:.1f} dB at {m['lower_gain_crossover_rad_s']:.3g} rad/s "
+                     f"(unstable if the gain falls {-m['lower_gain_margin_db']:.1f} dB)")
+    if m.get("upper_gain_margin_db") is not None:
+        parts.append(f"upper GM {m['upper_gain_margin_db']:+.1f} dB at {m['upper_gain_crossover_rad_s']:.3g} rad/s")
+    elif parts:
+        parts.append("no upper GM")
+    return ", ".join(parts) if parts else "GM inf"

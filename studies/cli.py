@@ -13,8 +13,8 @@ import sys
 
 __all__ = ["main", "UsageError", "build_parser"]
 
-COMMAND_MODULES = ("simulate", "params", "reproduce", "study", "bench", "oscillator", "linearize", "map", "closed_loop",
-                   "benchmark", "envelope")
+COMMAND_MODULES = ("simulate", "plot", "params", "reproduce", "study", "bench", "oscillator", "linearize", "map",
+                   "closed_loop", "benchmark", "envelope")
 
 
 class UsageError(Exception):

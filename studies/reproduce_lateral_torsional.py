@@ -214,7 +214,7 @@ def _case_dict(case: Case) -> dict[str, Any]:
 def run(params: PlantParameters | None = None, out_dir: str | Path | None = None,
         cases: Iterable[Case | int | str] | None = None, duration: float = 100.0,
         overrides: dict[str, float] | None = None, *, window_start: float | None = None,
-        keep_results: bool = False) -> dict[str, Any]:
+        keep_results: bool = False, progress: bool = False) -> dict[str, Any]:
     """Simulate the cases from rest and check the paper's claims.
 
     Parameters
@@ -236,6 +236,8 @@ def run(params: PlantParameters | None = None, out_dir: str | Path | None = None
     keep_results : bool
         Also return the :class:`~toolbox.simulation.SimulationResult` objects under
         ``"results"`` (not JSON-serialisable).
+    progress : bool
+        Show a progress bar over the cases on standard error (tqdm).
 
     Returns
     -------
@@ -264,7 +266,11 @@ def run(params: PlantParameters | None = None, out_dir: str | Path | None = None
     simulators: dict[str, Simulator] = {}
     results: dict[str, Any] = {}
     report_cases: dict[str, Any] = {}
+    from tqdm import tqdm
+    bar = tqdm(total=len(selected) + (out_dir is not None), desc="reproduce lateral-torsional", unit="step",
+               file=sys.stderr, disable=not progress, dynamic_ncols=True, leave=False)
     for case in selected:
+        bar.set_postfix_str(case.key)
         p = base.replace(wob=case.wob, surface_speed=case.surface_speed)
         if case.coupling not in simulators:
             simulators[case.coupling] = Simulator(build_model(ModelConfig(coupling=case.coupling)), dt=DT)
@@ -292,6 +298,7 @@ def run(params: PlantParameters | None = None, out_dir: str | Path | None = None
             "wall_time_s": wall,
         }
         results[case.key] = res
+        bar.update()
 
     p220 = base.replace(wob=220e3, surface_speed=12.57)
     case2 = report_cases.get("case2")
@@ -315,8 +322,11 @@ def run(params: PlantParameters | None = None, out_dir: str | Path | None = None
     if out_dir is not None:
         out = Path(out_dir)
         out.mkdir(parents=True, exist_ok=True)
+        bar.set_postfix_str("figures")
         report["figures"] = [str(f) for f in write_figures(results, base, out, window_start=window_start)]
+        bar.update()
         (out / "report.json").write_text(json.dumps(report, indent=2, sort_keys=True))
+    bar.close()
     if keep_results:
         report["results"] = results
     return report
@@ -335,12 +345,15 @@ def _fmt(value: float | None, spec: str, scale: float = 1.0) -> str:
 def format_report(report: dict[str, Any]) -> str:
     """The report as terminal tables: metrics per case, then each paper claim with PASS/FAIL."""
     lines = []
-    head = (f"{'case':<22} {'coupling':<8} {'WOB kN':>6} {'Omega':>6} {'SSI':>7} {'stick<0.5':>9} "
-            f"{'period s':>8} {'min w':>6} {'max w':>6} {'whirl Hz':>8} {'contact':>7} {'r_max mm':>8}")
+    head = (f"{'case':<22} {'coupling':<8} {'WOB':>6} {'Omega':>6} {'SSI':>7} {'creep':>9} "
+            f"{'period':>8} {'min w':>6} {'max w':>6} {'whirl':>8} {'contact':>7} {'r_max':>8}")
+    units = (f"{'':<22} {'':<8} {'kN':>6} {'rad/s':>6} {'-':>7} {'<0.5rad/s':>9} "
+             f"{'s':>8} {'rad/s':>6} {'rad/s':>6} {'Hz':>8} {'-':>7} {'mm':>8}")
     lines.append(f"Seed 001 lateral-torsional reproduction: {report['duration']:g} s from rest, metrics on "
                  f"t >= {report['window_start']:g} s" + (f"; overrides {report['overrides']}" if report["overrides"]
                                                         else ""))
     lines.append(head)
+    lines.append(units)
     lines.append("-" * len(head))
     for key, c in report["cases"].items():
         m, case = c["metrics"], c["case"]
@@ -351,6 +364,8 @@ def format_report(report: dict[str, Any]) -> str:
             f"{_fmt(m['stick_slip_period'], '8.3f')} {_fmt(m['min_bit_speed'], '6.2f')} "
             f"{_fmt(m['max_bit_speed'], '6.2f')} {_fmt(m['whirl_frequency_hz'], '+8.3f')} "
             f"{_fmt(m['contact_fraction'], '7.3f')} {_fmt(m['max_radial_displacement'], '8.2f', 1e3)}")
+    lines.append("creep: share of the window with the bit below 0.5 rad/s (4.8 rpm), the stick phase: the tanh law "
+                 "creeps at 0.1-0.2 rad/s instead of stopping, so a 0.1 rad/s threshold sees no stick")
     lines.append("")
     head2 = f"{'case':<22} {'paper claim (check)':<58} {'measured':>10}  result"
     lines.append(head2)
@@ -380,11 +395,37 @@ def format_report(report: dict[str, Any]) -> str:
 # Figures
 # ------------------------------------------------------------------------------------------------
 _COLOURS = {"case1": "C0", "case2": "C1", "case3": "C2", "case4": "C3", "case5": "C4"}
+_LATERAL = ("case1", "case2", "case3", "case4", "case5")
+#: torsion-only reference lines: 220 kN black dashed, 160 kN grey dotted, drawn over the cases
+_REFERENCE_STYLE = {220e3: {"color": "k", "ls": (0, (5, 3)), "lw": 0.9},
+                    160e3: {"color": "0.45", "ls": (0, (1, 1.5)), "lw": 1.3}}
+_RPM = 30.0 / math.pi
+
+
+def _conditions(res) -> str:
+    """``one-way, 220 kN, 12.57 rad/s (120 rpm)`` from a result's parameters and model."""
+    P = res.parameters
+    return (f"{res.model.get('coupling', '?')}, {P['wob'] / 1e3:g} kN, {P['surface_speed']:.4g} rad/s "
+            f"({P['surface_speed'] * _RPM:.0f} rpm)")
+
+
+def _label(key: str, res) -> str:
+    if key.startswith("case"):
+        return f"case {key[4:]}: {_conditions(res)}"
+    return f"torsion only, {res.parameters['wob'] / 1e3:g} kN"
 
 
 def write_figures(results: dict[str, Any], params: PlantParameters, out_dir: Path,
                   window_start: float = 70.0, nperseg: int = 2048) -> list[Path]:
     """Figures like the paper's Fig. 2-4 from the simulated ``results`` (key -> SimulationResult).
+
+    * ``fig2_time_histories.png``: bit speed (rpm on the right axis), surface torque and radial
+      displacement of cases 1-3 (12.57 rad/s) and 4-5 (10.47 rad/s), with the torsion-only rows as
+      reference lines (220 kN black dashed, 160 kN grey dotted) drawn over the cases;
+    * ``fig3_orbits.png``: the orbit of every lateral case over the metrics window, the clearance
+      circle drawn on top;
+    * ``fig4_whirl_spectrograms.png``: whirl spectrograms on one colour scale (with its colour bar),
+      Eq. 13 and Eq. 14 evaluated along the run.
 
     Returns the paths written; a figure whose cases were not run is skipped.
     """
@@ -396,75 +437,109 @@ def write_figures(results: dict[str, Any], params: PlantParameters, out_dir: Pat
     written: list[Path] = []
     r_c = params["radial_clearance"]
 
-    def label(key: str) -> str:
-        return f"case {key[4:]}" if key.startswith("case") else key
-
-    # Fig. 2: bit speed and radial displacement vs time.
+    # Fig. 2: bit speed, surface torque and radial displacement vs time.
     groups = {12.57: ("case1", "case2", "case3"), 10.47: ("case4", "case5")}
     if results:
-        fig, axes = plt.subplots(2, 2, figsize=(12, 7), sharex=True)
+        fig, axes = plt.subplots(3, 2, figsize=(13, 10), sharex=True)
         for col, (omega, keys) in enumerate(groups.items()):
-            ax_w, ax_r = axes[0, col], axes[1, col]
-            for key, res in results.items():
-                if key.startswith("torsion") and key.endswith(f"{omega:.2f}"):
-                    ax_w.plot(res.time, res["bit_speed"], color="0.6", lw=0.8, ls="--", label=key)
+            ax_w, ax_t, ax_r = axes[:, col]
+            peak = [1.0]
             for key in keys:
                 if key in results:
                     res = results[key]
-                    ax_w.plot(res.time, res["bit_speed"], color=_COLOURS[key], lw=0.9, label=label(key))
-                    ax_r.plot(res.time, 1e3 * res["radial_displacement"], color=_COLOURS[key], lw=0.7,
-                              label=label(key))
-            ax_r.axhline(1e3 * r_c, color="k", lw=0.8, ls=":", label="clearance $r_c$")
-            ax_w.set_title(f"({'ab'[col]}) bit speed, $\\Omega$ = {omega} rad/s")
-            ax_r.set_title(f"({'cd'[col]}) radial displacement, $\\Omega$ = {omega} rad/s")
+                    c = _COLOURS[key]
+                    ax_w.plot(res.time, res["bit_speed"], color=c, lw=1.0, label=_label(key, res))
+                    ax_t.plot(res.time, res["surface_torque"] / 1e3, color=c, lw=1.0)
+                    ax_r.plot(res.time, 1e3 * res["radial_displacement"], color=c, lw=0.6)
+                    peak.append(float(np.max(res["bit_speed"])))
+            for key, res in results.items():  # the references on top, so none hides under a case
+                if key.startswith("torsion") and key.endswith(f"{omega:.2f}"):
+                    style = _REFERENCE_STYLE.get(res.parameters["wob"], {"color": "0.3", "ls": "-.", "lw": 0.9})
+                    same = [k for k in keys if k in results and results[k].model.get("coupling") == "one-way"
+                            and results[k].parameters["wob"] == res.parameters["wob"]]
+                    note = f" (= {', '.join('case ' + k[4:] for k in same)}: one-way leaves the torsion unchanged)" \
+                        if same else ""
+                    ax_w.plot(res.time, res["bit_speed"], zorder=4, label=_label(key, res) + note, **style)
+                    ax_t.plot(res.time, res["surface_torque"] / 1e3, zorder=4, **style)
+                    peak.append(float(np.max(res["bit_speed"])))
+            ax_r.axhline(1e3 * r_c, color="k", lw=0.9, ls=":", zorder=4, label=f"clearance $r_c$ = {1e3 * r_c:.1f} mm")
+            head = f"$\\Omega$ = {omega} rad/s ({omega * _RPM:.0f} rpm)"
+            ax_w.set_title(f"({'ab'[col]}) bit speed, {head}")
+            ax_t.set_title(f"({'cd'[col]}) surface torque, {head}")
+            ax_r.set_title(f"({'ef'[col]}) radial displacement of the BHA, {head}")
             ax_w.set_ylabel("bit speed [rad/s]")
+            rpm = ax_w.secondary_yaxis("right", functions=(lambda w: w * _RPM, lambda n: n / _RPM))
+            rpm.set_ylabel("[rpm]")
+            ax_w.set_ylim(-1.0, 1.55 * max(peak))  # room for the legend above the traces
+            ax_t.set_ylabel("surface torque [kN m]")
             ax_r.set_ylabel("r [mm]")
             ax_r.set_xlabel("time [s]")
-            ax_w.legend(fontsize=7, loc="upper right")
-            ax_r.legend(fontsize=7, loc="lower right")
+            ax_w.legend(fontsize=7, loc="upper center", ncol=1, framealpha=0.9)
+            ax_r.legend(fontsize=7, loc="lower right", framealpha=0.9)
+            for ax in (ax_w, ax_t, ax_r):
+                ax.grid(True, alpha=0.3)
+        fig.suptitle("Fig. 2: start-up from rest; torsion-only rows: 220 kN black dashed, 160 kN grey dotted",
+                     fontsize=10)
         fig.tight_layout()
         path = out_dir / "fig2_time_histories.png"
         fig.savefig(path, dpi=120)
         plt.close(fig)
         written.append(path)
 
-    lateral = [k for k in ("case2", "case3", "case4", "case5") if k in results]
+    lateral = [k for k in _LATERAL if k in results]
     if lateral:
-        # Fig. 3: steady orbits with the clearance circle.
-        fig, axes = plt.subplots(2, 2, figsize=(9, 9))
+        from toolbox.metrics import compute_metrics
+        # Fig. 3: steady orbits, the clearance circle on top.
+        fig, axes = plt.subplots(2, 3, figsize=(13, 9))
         circle = np.linspace(0, 2 * np.pi, 400)
-        for ax, key in zip(axes.flat, ("case2", "case3", "case4", "case5")):
-            ax.plot(1e3 * r_c * np.cos(circle), 1e3 * r_c * np.sin(circle), "k:", lw=0.8)
-            if key in results:
-                w = results[key].window(window_start)
-                ax.plot(1e3 * w["x"], 1e3 * w["y"], color=_COLOURS[key], lw=0.4)
-            ax.set_title(label(key))
+        lim = 1.15e3 * r_c
+        for ax, key in zip(axes.flat, _LATERAL):
+            if key not in results:
+                ax.set_visible(False)
+                continue
+            res = results[key]
+            w = res.window(window_start)
+            m = compute_metrics(res, window_start=window_start)
+            ax.plot(1e3 * w["x"], 1e3 * w["y"], color=_COLOURS[key], lw=0.4)
+            ax.plot(1e3 * r_c * np.cos(circle), 1e3 * r_c * np.sin(circle), color="k", ls=(0, (4, 3)), lw=0.9,
+                    zorder=5)
+            whirl = "-" if m.whirl_frequency_hz is None else f"{m.whirl_frequency_hz:+.2f} Hz"
+            ssi = "-" if m.ssi is None else f"{m.ssi:.3g}"
+            ax.set_title(f"{_label(key, res)}\nSSI {ssi}, whirl {whirl}, contact "
+                         f"{100 * (m.contact_fraction or 0):.0f} %", fontsize=9)
             ax.set_aspect("equal")
-            lim = 1.15e3 * r_c
             ax.set_xlim(-lim, lim)
             ax.set_ylim(-lim, lim)
             ax.set_xlabel("x [mm]")
             ax.set_ylabel("y [mm]")
-        fig.suptitle(f"BHA orbits, t >= {window_start:g} s (dotted: clearance {1e3 * r_c:.1f} mm)")
+        axes.flat[-1].set_visible(False)
+        fig.suptitle(f"Fig. 3: BHA orbits, t >= {window_start:g} s (dashed: clearance {1e3 * r_c:.1f} mm)")
         fig.tight_layout()
         path = out_dir / "fig3_orbits.png"
         fig.savefig(path, dpi=120)
         plt.close(fig)
         written.append(path)
 
-        # Fig. 4: whirl spectrograms with Eq. 13 and Eq. 14 evaluated along the run.
-        fig, axes = plt.subplots(2, 2, figsize=(12, 8), sharey=True)
-        for ax, key in zip(axes.flat, ("case2", "case3", "case4", "case5")):
-            ax.set_title(label(key))
-            ax.set_xlabel("time [s]")
-            ax.set_ylabel("whirl frequency [Hz] (< 0: backward)")
-            if key not in results:
-                continue
+        # Fig. 4: whirl spectrograms on one colour scale, Eq. 13 and Eq. 14 evaluated along the run.
+        specs = {}
+        for key in lateral:
             res = results[key]
             f, t, S = whirl_spectrogram(res, nperseg=min(nperseg, len(res.time)))
             band = np.abs(f) <= 15.0
-            ax.pcolormesh(t, f[band], 10 * np.log10(S[band] + 1e-30), shading="auto", cmap="viridis",
-                          vmin=10 * np.log10(S[band].max() + 1e-30) - 60)
+            specs[key] = (f[band], t, 10 * np.log10(S[band] + 1e-30))
+        vmax = max(float(v[2].max()) for v in specs.values())
+        fig, axes = plt.subplots(2, 3, figsize=(15, 8.5), sharey=True, layout="constrained")
+        mesh = None
+        for ax, key in zip(axes.flat, _LATERAL):
+            if key not in results:
+                ax.set_visible(False)
+                continue
+            res = results[key]
+            f, t, level = specs[key]
+            ax.set_title(_label(key, res), fontsize=9)
+            ax.set_xlabel("time [s]")
+            ax.set_ylabel("whirl frequency [Hz] (< 0: backward)")
+            mesh = ax.pcolormesh(t, f, level, shading="auto", cmap="viridis", vmin=vmax - 60, vmax=vmax)
             n = min(nperseg, len(res.time))
             speed = np.convolve(res["bit_speed"], np.ones(n) / n, mode="same")
             speed_t = np.interp(t, res.time, speed)
@@ -477,7 +552,17 @@ def write_figures(results: dict[str, Any], params: PlantParameters, out_dir: Pat
             ax.plot(t, f14, "r-", lw=1.0, label="Eq. 14 rolling")
             ax.set_ylim(-15, 15)
             ax.legend(fontsize=7, loc="upper right")
-        fig.tight_layout()
+        host = axes.flat[-1]  # the sixth slot holds the colour bar, beside the panels
+        host.set_visible(True)
+        host.axis("off")
+        if mesh is not None:
+            cax = host.inset_axes([0.02, 0.0, 0.07, 1.0])
+            fig.colorbar(mesh, cax=cax, label="PSD of z = x + i y [dB re 1 m$^2$/Hz], one scale for all panels")
+            host.text(0.42, 0.5, "white dashed: Eq. 13, $\\pm$ the lateral\nnatural frequency at the bit speed\n\n"
+                      "red: Eq. 14, backward rolling\nat the bit speed\n\n< 0 Hz: backward whirl", transform=host.transAxes,
+                      va="center", fontsize=9)
+        fig.suptitle("Fig. 4: whirl spectrograms (2.05 s segments); the white dashed lines are Eq. 13, the red "
+                     "Eq. 14", fontsize=10)
         path = out_dir / "fig4_whirl_spectrograms.png"
         fig.savefig(path, dpi=120)
         plt.close(fig)

@@ -208,12 +208,20 @@ def _figures(out: pathlib.Path, flows, cycles, curves, sweep, sweep_cycles, geom
 
     for name, key, label in (("fig12_string_angle.png", "angle", "vibration angle [rad]"),
                              ("fig13_string_speed.png", "angular_velocity", "vibration speed [rad/s]")):
-        fig, axes = plt.subplots(len(flows), 1, figsize=(7, 7), sharex=True)
+        # one y-scale for every flow, so the trend with the flow reads at a glance
+        fig, axes = plt.subplots(len(flows), 1, figsize=(7, 7.5), sharex=True, sharey=True)
         for ax, q, cv in zip(axes, flows, curves):
-            ax.plot(cv["t"] * 1e3, getattr(cv["string"], key), lw=0.6)
-            ax.set(ylabel=label, title=f"q1 = {q:g} L/s")
+            y = getattr(cv["string"], key)
+            ax.plot(cv["t"] * 1e3, y, lw=0.6)
+            peak = float(np.abs(y).max())
+            ax.axhline(peak, color="C3", lw=0.8, ls="--")
+            ax.axhline(-peak, color="C3", lw=0.8, ls="--")
+            unit = label[label.index("[") + 1:label.index("]")]
+            ax.set(ylabel=label, title=f"q1 = {q:g} L/s: max |{key.replace('_', ' ')}| {peak:.3g} {unit}")
             ax.grid(True)
-        axes[-1].set_xlabel("time [ms]")
+        axes[-1].set_xlabel("time in one oscillator cycle [ms]")
+        fig.suptitle(f"{'Fig. 12' if key == 'angle' else 'Fig. 13'}: string response to the impacts "
+                     "(same scale for every flow; dashed: the peak)", fontsize=10)
         save(fig, name)
     return paths
 

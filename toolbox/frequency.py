@@ -20,13 +20,18 @@ oscillator="averaged")``); until that module exists it raises ImportError.
 
 Margins (:func:`loop_margins`) are python-control's ``stability_margins`` of
 an open loop ``L`` under unity negative feedback: gain margin [-] (absolute,
-not dB) at the phase crossover, phase margin [deg] at the gain crossover, the
-stability margin ``1/max|S|``.  For a *plant* path such as
-``speed->bit_speed`` they are the margins of closing that path with unit gain
-(bit speed fed back to the top-drive speed command); the classical design
-study (``studies/classical_design.py``) computes them for ``L = C P``.
-Figures use python-control's own ``bode_plot`` / ``nyquist_plot``: rad/s on
-the frequency axis, magnitude as a ratio (log axis), phase in degrees.
+and in dB) at the phase crossover, phase margin [deg] at the gain crossover, the
+stability margin ``1/max|S|``.  A gain margin below 1 (negative in dB) is a
+**lower** gain margin: the loop is stable only *above* that gain factor and goes
+unstable if its gain falls by that many dB (an open-loop unstable plant, such
+as the torque-driven top drive, has one); :class:`Margins` reports the lower
+and the upper gain margin separately and names them (:meth:`Margins.gain_margin_text`).
+For a *plant* path such as ``speed->bit_speed`` they are the margins of closing
+that path with unit gain (bit speed fed back to the top-drive speed command);
+the classical design study (``studies/classical_design.py``) computes them for
+``L = C P``.  Figures: :func:`loop_bode_figure` (magnitude in dB, phase in
+degrees, margins drawn and named), and python-control's ``bode_plot`` (in dB) /
+``nyquist_plot`` for plant paths; rad/s on every frequency axis.
 """
 
 from __future__ import annotations
@@ -43,8 +48,8 @@ from .model import ModelConfig
 from .parameters import PlantParameters
 
 __all__ = ["PATHS", "PathSpec", "plant_path", "FrequencyResponse", "frequency_response", "Margins",
-           "loop_margins", "PoleTable", "poles_damping", "bode_figure", "nyquist_figure", "path_report",
-           "DEFAULT_OMEGA"]
+           "loop_margins", "PoleTable", "poles_damping", "bode_figure", "loop_bode_figure", "nyquist_figure",
+           "path_report", "DEFAULT_OMEGA"]
 
 #: Default frequency grid [rad/s]: 0.01-100 rad/s covers the first torsional mode
 #: (0.83 rad/s), the top-drive speed loop and the lateral mode (25 rad/s).
@@ -147,7 +152,8 @@ class Margins:
     Attributes
     ----------
     gain_margin : float
-        [-] (ratio; ``inf`` if the phase never crosses -180 deg).
+        python-control's gain margin [-] (ratio; ``inf`` if the phase never crosses -180 deg).
+        Below 1 it is a *lower* gain margin (see ``lower_gain_margin``).
     phase_margin : float
         [deg] (``inf`` if |L| never crosses 1).
     stability_margin : float
@@ -159,6 +165,13 @@ class Margins:
         the plot encircles -1 this many times counter-clockwise).
     closed_loop_stable : bool
         From the closed-loop poles (the margins alone do not say this when L is unstable).
+    lower_gain_margin : float
+        Largest gain factor below 1 at a -180 deg crossing [-]: the loop goes unstable if its gain
+        is multiplied by this (falls by ``-lower_gain_margin_db`` dB); ``0`` if there is none.
+    upper_gain_margin : float
+        Smallest gain factor above 1 at a -180 deg crossing [-]; ``inf`` if there is none.
+    lower_gain_crossover, upper_gain_crossover : float
+        Their frequencies [rad/s] (``nan`` if none).
     """
 
     gain_margin: float
@@ -169,13 +182,51 @@ class Margins:
     stability_margin_frequency: float
     open_loop_unstable_poles: int
     closed_loop_stable: bool
+    lower_gain_margin: float = 0.0
+    upper_gain_margin: float = float("inf")
+    lower_gain_crossover: float = float("nan")
+    upper_gain_crossover: float = float("nan")
 
     @property
     def gain_margin_db(self) -> float:
-        return float(20 * np.log10(self.gain_margin)) if np.isfinite(self.gain_margin) else float("inf")
+        """python-control's gain margin [dB]; negative for a lower gain margin."""
+        return _db(self.gain_margin)
+
+    @property
+    def gain_margin_kind(self) -> str:
+        """``"lower"`` (gain margin < 1: stable only above that gain), ``"upper"`` or ``"none"`` (no crossing)."""
+        if not np.isfinite(self.gain_margin):
+            return "none"
+        return "lower" if self.gain_margin < 1.0 else "upper"
+
+    @property
+    def lower_gain_margin_db(self) -> float:
+        """[dB], <= 0; ``-inf`` if there is no lower gain margin."""
+        return _db(self.lower_gain_margin)
+
+    @property
+    def upper_gain_margin_db(self) -> float:
+        """[dB], >= 0; ``inf`` if there is no upper gain margin."""
+        return _db(self.upper_gain_margin)
+
+    def gain_margin_text(self) -> str:
+        """The gain margins in words and dB, e.g. ``"lower GM -34.0 dB at 0.109 rad/s, no upper GM"``."""
+        parts = []
+        if self.lower_gain_margin > 0:
+            parts.append(f"lower GM {self.lower_gain_margin_db:.1f} dB at {self.lower_gain_crossover:.3g} rad/s")
+        if np.isfinite(self.upper_gain_margin):
+            parts.append(f"upper GM {self.upper_gain_margin_db:+.1f} dB at {self.upper_gain_crossover:.3g} rad/s")
+        elif parts:
+            parts.append("no upper GM")
+        return ", ".join(parts) if parts else "GM inf (no -180 deg crossing)"
 
     def as_dict(self) -> dict:
         return {"gain_margin": self.gain_margin, "gain_margin_db": self.gain_margin_db,
+                "gain_margin_kind": self.gain_margin_kind,
+                "lower_gain_margin_db": self.lower_gain_margin_db if self.lower_gain_margin > 0 else None,
+                "lower_gain_crossover_rad_s": self.lower_gain_crossover,
+                "upper_gain_margin_db": self.upper_gain_margin_db if np.isfinite(self.upper_gain_margin) else None,
+                "upper_gain_crossover_rad_s": self.upper_gain_crossover,
                 "phase_margin_deg": self.phase_margin, "stability_margin": self.stability_margin,
                 "phase_crossover_rad_s": self.phase_crossover, "gain_crossover_rad_s": self.gain_crossover,
                 "stability_margin_frequency_rad_s": self.stability_margin_frequency,
@@ -183,10 +234,23 @@ class Margins:
                 "closed_loop_stable": self.closed_loop_stable}
 
 
+def _db(ratio: float) -> float:
+    if ratio <= 0:
+        return float("-inf")
+    return float(20 * np.log10(ratio)) if np.isfinite(ratio) else float("inf")
+
+
 def loop_margins(L: control.LTI | LinearModel) -> Margins:
     """Margins of the open loop ``L`` (SISO) under unity negative feedback."""
     sys = L.sys if isinstance(L, LinearModel) else L
     gm, pm, _sm, wpc, wgc, _wms = control.stability_margins(sys)
+    gms, _, _, wpcs, _, _ = control.stability_margins(sys, returnall=True)
+    gms, wpcs = np.atleast_1d(np.asarray(gms, float)), np.atleast_1d(np.asarray(wpcs, float))
+    below, above = gms < 1.0, gms > 1.0
+    lower, w_lower = (float(gms[below].max()), float(wpcs[below][np.argmax(gms[below])])) if below.any() \
+        else (0.0, float("nan"))
+    upper, w_upper = (float(gms[above].min()), float(wpcs[above][np.argmin(gms[above])])) if above.any() \
+        else (float("inf"), float("nan"))
     # min |1 + L| on a dense grid (python-control's sm can miss the minimum of a
     # high-gain loop); the grid spans the loop's poles and zeros by 3 decades.
     pz = np.concatenate([np.abs(control.poles(sys)), np.abs(control.zeros(sys))])
@@ -199,7 +263,7 @@ def loop_margins(L: control.LTI | LinearModel) -> Margins:
     ol = np.asarray(control.poles(sys))
     cl = np.asarray(control.poles(control.feedback(sys, 1)))
     return Margins(float(gm), float(pm), float(sm), float(wpc), float(wgc), float(wms),
-                   int(np.sum(ol.real > 1e-12)), bool(np.all(cl.real < 0)))
+                   int(np.sum(ol.real > 1e-12)), bool(np.all(cl.real < 0)), lower, upper, w_lower, w_upper)
 
 
 @dataclass(frozen=True)
@@ -245,7 +309,10 @@ def poles_damping(sys: control.LTI | LinearModel) -> PoleTable:
 def bode_figure(systems: Sequence[control.LTI] | control.LTI, path: str | Path | None = None, *,
                 omega: np.ndarray | None = None, labels: Sequence[str] | None = None,
                 display_margins: bool | str = False, title: str | None = None):
-    """Bode plot with python-control's conventions; saved to ``path`` if given. Returns the figure."""
+    """Bode plot with python-control's conventions, magnitude in dB; saved to ``path`` if given. Returns the figure.
+
+    For an open loop whose gain margin may be a lower one, use :func:`loop_bode_figure`, which names it.
+    """
     import matplotlib
     matplotlib.use("Agg", force=False)
     import matplotlib.pyplot as plt
@@ -255,10 +322,91 @@ def bode_figure(systems: Sequence[control.LTI] | control.LTI, path: str | Path |
     resp = [control.frequency_response(s, omega) for s in systems]
     kwargs = {"display_margins": display_margins} if display_margins else {}
     cplt = control.bode_plot(resp, label=list(labels) if labels else None, title=title, wrap_phase=True,
-                             **kwargs)
+                             dB=True, **kwargs)
     fig = cplt.figure
+    if display_margins and len(systems) == 1:
+        # python-control prints a lower gain margin as a bare negative "Gm"; name it
+        m = loop_margins(systems[0])
+        pm = f"PM {m.phase_margin:.1f} deg" if np.isfinite(m.phase_margin) else "PM inf"
+        fig.axes[0].set_title(f"{m.gain_margin_text()}, {pm}", fontsize=9)  # (the title is the suptitle)
     if path is not None:
         fig.savefig(path, dpi=120, bbox_inches="tight")
+        plt.close(fig)
+    return fig
+
+
+def loop_bode_figure(loops: Sequence[control.LTI], labels: Sequence[str], path: str | Path | None = None, *,
+                     omega: np.ndarray | None = None, title: str | None = None):
+    """Bode plots of open loops ``L`` side by side, magnitude in dB, phase in degrees, margins drawn and named.
+
+    Each column is one loop: the 0 dB and -180 deg lines, the phase margin at the gain crossover,
+    and every gain margin at its -180 deg crossing, labelled ``lower GM`` (the loop goes unstable if
+    its gain *falls* by that much) or ``upper GM``.  The column title states the margins in dB/deg.
+
+    Parameters
+    ----------
+    loops : sequence of control.LTI
+        SISO open loops.
+    labels : sequence of str
+        One per loop (the column titles).
+    path : path, optional
+        Saved there if given.
+    omega : ndarray, optional
+        Frequencies [rad/s] (default 0.01-300 rad/s).
+
+    Returns
+    -------
+    matplotlib.figure.Figure
+    """
+    import matplotlib
+    matplotlib.use("Agg", force=False)
+    import matplotlib.pyplot as plt
+    omega = np.logspace(-2, 2.5, 1000) if omega is None else np.asarray(omega, float)
+    n = len(loops)
+    fig, axes = plt.subplots(2, n, figsize=(6 * n, 6.5), sharex=True, squeeze=False)
+    for j, (L, lab) in enumerate(zip(loops, labels)):
+        m = loop_margins(L)
+        resp = np.asarray(control.frequency_response(L, omega).complex).reshape(-1)
+        mag_db = 20 * np.log10(np.abs(resp))
+        phase = np.degrees(np.unwrap(np.angle(resp)))
+        # the branch whose high-frequency phase lies in (-360, 0]: a strictly proper loop ends there
+        phase -= 360.0 * np.ceil(phase[-1] / 360.0)
+        ax_m, ax_p = axes[0, j], axes[1, j]
+        ax_m.semilogx(omega, mag_db, "C0", lw=1.4)
+        ax_p.semilogx(omega, phase, "C0", lw=1.4)
+        ax_m.axhline(0.0, color="k", lw=0.8, ls=":")
+        for k in range(int(np.floor(phase.min() / 360.0)), int(np.ceil(phase.max() / 360.0)) + 1):
+            if phase.min() - 30 <= -180 + 360 * k <= phase.max() + 30:
+                ax_p.axhline(-180.0 + 360 * k, color="k", lw=0.8, ls=":")
+        if np.isfinite(m.phase_margin) and np.isfinite(m.gain_crossover):
+            ph = float(np.interp(np.log(m.gain_crossover), np.log(omega), phase))
+            ax_p.vlines(m.gain_crossover, ph - m.phase_margin, ph, color="C2", lw=2.0)
+            ax_p.annotate(f"PM {m.phase_margin:.1f} deg\nat {m.gain_crossover:.3g} rad/s",
+                          (m.gain_crossover, ph - 0.5 * m.phase_margin), xytext=(-6, 0), textcoords="offset points",
+                          color="C2", fontsize=8, ha="right", va="center")
+        for kind, gm, w in (("lower", m.lower_gain_margin, m.lower_gain_crossover),
+                            ("upper", m.upper_gain_margin, m.upper_gain_crossover)):
+            if not (0 < gm < np.inf and np.isfinite(w)):
+                continue
+            level = float(np.interp(np.log(w), np.log(omega), mag_db))
+            ax_m.vlines(w, min(0.0, level), max(0.0, level), color="C3", lw=2.0)
+            note = "gain may fall" if kind == "lower" else "gain may rise"
+            ax_m.annotate(f"{kind} GM {_db(gm):+.1f} dB\nat {w:.3g} rad/s\n({note} {abs(_db(gm)):.1f} dB)",
+                          (w, 0.5 * level), xytext=(-6, 0), textcoords="offset points", color="C3", fontsize=8,
+                          ha="right", va="center")
+        pm = f"PM {m.phase_margin:.1f} deg" if np.isfinite(m.phase_margin) else "PM inf"
+        ax_m.set_title(f"{lab}\n{m.gain_margin_text()}, {pm}", fontsize=9)
+        ax_m.set_ylabel("|L| [dB]")
+        ax_p.set_ylabel("phase of L [deg]")
+        ax_p.set_xlabel("frequency [rad/s]")
+        ax_p.yaxis.set_major_locator(matplotlib.ticker.MultipleLocator(90))
+        for ax in (ax_m, ax_p):
+            ax.grid(True, which="both", alpha=0.3)
+    if title:
+        fig.suptitle(title, fontsize=10)
+    fig.tight_layout()
+    if path is not None:
+        fig.savefig(path, dpi=120)
         plt.close(fig)
     return fig
 

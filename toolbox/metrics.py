@@ -49,12 +49,32 @@ __all__ = [
     "rolling_frequency_hz",
     "DEFAULT_WINDOW_FRACTION",
     "MIN_WINDOW_SAMPLES",
+    "METRIC_UNITS",
 ]
 
 #: Fraction of the run analysed when no ``window_start`` is given (the last 30 %).
 DEFAULT_WINDOW_FRACTION = 0.3
 #: Fewest samples an analysis window may hold.
 MIN_WINDOW_SAMPLES = 16
+
+#: SI unit of every metric key of :meth:`Metrics.as_dict`, of ``stickslip simulate``'s extra keys and of
+#: :func:`closed_loop_metrics` ("-" for a ratio or fraction, "" for a count or a label).
+METRIC_UNITS: dict[str, str] = {
+    "window_start": "s", "window_end": "s", "ssi": "-", "ssi_peak_to_mean": "-", "stick_fraction": "-",
+    "stick_fraction_creep": "-", "stick_threshold": "rad/s", "creep_threshold": "rad/s", "stick_slip_period": "s",
+    "stick_slip_cycles": "", "min_bit_speed": "rad/s", "mean_bit_speed": "rad/s", "max_bit_speed": "rad/s",
+    "whirl_frequency_hz": "Hz", "contact_fraction": "-", "contact_force_threshold": "N",
+    "max_radial_displacement": "m", "mean_radial_displacement": "m", "lateral_natural_frequency_hz": "Hz",
+    "rolling_frequency_hz": "Hz", "wall_time_s": "s", "flow_lps": "L/s", "ssi_slow": "-",
+    "stick_fraction_slow": "-", "stick_fraction_creep_slow": "-", "min_bit_speed_slow": "rad/s",
+    "max_bit_speed_slow": "rad/s",
+    # closed loop
+    "bit_speed_error": "-", "peak_surface_torque": "N m", "peak_motor_torque": "N m",
+    "peak_surface_torque_run": "N m", "peak_motor_torque_run": "N m", "mean_flow_lps": "L/s", "pump_energy_J": "J",
+    "top_drive_energy_J": "J", "controller_time_median_ms": "ms", "controller_time_max_ms": "ms",
+    "fallback_steps": "", "controller_errors": "", "estimator_bit_speed_rms_error": "rad/s",
+    "flow_clipped_by_rating": "", "motor_torque_limited_samples": "", "status": "",
+}
 
 _EQ13_NAMES = ("youngs_modulus", "area_moment", "bha_length", "wob", "b0", "b1", "b2", "b3", "bha_mass")
 _EQ14_NAMES = ("bha_outer_diameter", "radial_clearance")

@@ -82,10 +82,11 @@ class PulseSimulator(Simulator):
             return super().make_step(np.append(x, 0.0), u, p)[:-1]
         return super().make_step(x, u, p)
 
-    def run(self, params, duration: float, x0=None, input_signal=None, metadata=None) -> SimulationResult:
+    def run(self, params, duration: float, x0=None, input_signal=None, metadata=None,
+            progress: bool = False) -> SimulationResult:
         if x0 is not None and self.method == "funnel":
             x0 = np.append(np.asarray(x0, float).ravel(), 0.0)
-        r = super().run(params, duration, x0=x0, input_signal=input_signal, metadata=metadata)
+        r = super().run(params, duration, x0=x0, input_signal=input_signal, metadata=metadata, progress=progress)
         stats = dict(r.stats, pulse_method=self.method, max_step=self.max_step,
                      funnel_gain=self.funnel_gain if self.method == "funnel" else None)
         if self.method == "cap":

@@ -119,12 +119,32 @@ class SimulationResult:
         return float(self.time[1] - self.time[0])
 
     # -- persistence: npz for arrays, JSON for metadata (no pickle) ------------------------------
-    def save(self, path: str | Path) -> Path:
-        """Write ``path`` (.npz arrays) and ``path`` with suffix .json (metadata). Returns the npz path."""
+    def save(self, path: str | Path, metrics=None) -> Path:
+        """Write ``path`` (.npz arrays) and ``path`` with suffix .json (metadata and metrics). Returns the npz path.
+
+        Parameters
+        ----------
+        path : str or Path
+            File name; the suffix is replaced by ``.npz`` and ``.json``.
+        metrics : Metrics or dict, optional
+            The run's metrics to store under ``"metrics"`` in the JSON (SI, ``null`` where undefined);
+            default :func:`toolbox.metrics.compute_metrics` over the last 30 % of the run (``null`` if the
+            run has no ``bit_speed`` or is too short).
+
+        The format, ``stickslip.SimulationResult/1``, is described in ``docs/formats.md``.
+        """
         path = Path(path)
         if path.suffix != ".npz":
             path = path.with_suffix(".npz")
         path.parent.mkdir(parents=True, exist_ok=True)
+        if metrics is None:
+            from .metrics import compute_metrics
+            try:
+                metrics = compute_metrics(self)
+            except ValueError:
+                metrics = None
+        if metrics is not None and hasattr(metrics, "as_dict"):
+            metrics = metrics.as_dict()
         np.savez_compressed(path, time=self.time, states=self.states, outputs=self.outputs, inputs=self.inputs)
         meta = {
             "format": "stickslip.SimulationResult/1",
@@ -132,13 +152,18 @@ class SimulationResult:
             "output_names": list(self.output_names), "output_units": list(self.output_units),
             "input_names": list(self.input_names), "input_units": list(self.input_units),
             "parameters": self.parameters, "model": self.model, "stats": jsonable(self.stats, fallback=str),
+            "metrics": jsonable(metrics, fallback=str),
         }
         path.with_suffix(".json").write_text(json.dumps(meta, indent=2, sort_keys=True))
         return path
 
     @classmethod
     def load(cls, path: str | Path) -> "SimulationResult":
-        """Read a result written by :meth:`save`."""
+        """Read a result written by :meth:`save` (``path`` with or without its suffix).
+
+        The stored metrics are in the JSON (``"metrics"``); recompute them with
+        :func:`toolbox.metrics.compute_metrics` for another window.
+        """
         path = Path(path)
         if path.suffix != ".npz":
             path = path.with_suffix(".npz")
@@ -243,7 +268,7 @@ class Simulator:
     def run(self, params: PlantParameters | np.ndarray, duration: float,
             x0: np.ndarray | None = None,
             input_signal: Callable[[np.ndarray], np.ndarray] | np.ndarray | float | None = None,
-            metadata: dict | None = None) -> SimulationResult:
+            metadata: dict | None = None, progress: bool = False) -> SimulationResult:
         """Simulate ``duration`` seconds.
 
         Parameters
@@ -259,6 +284,15 @@ class Simulator:
             callable ``u(t) -> (nu,)`` evaluated at the start of each step, an array of shape
             (n_steps, nu) or (nu,), or a scalar for a one-input model.  Default:
             :meth:`SymbolicModel.default_input` (``surface_speed``, ``flow_rate``).
+        metadata : dict, optional
+            Added to the result's ``model`` record (e.g. the preset's name).
+        progress : bool
+            Show a progress bar of the simulated time on standard error (tqdm) once the run has
+            taken more than a second.
+
+        Returns
+        -------
+        SimulationResult
         """
         model = self.model
         if isinstance(params, PlantParameters):
@@ -289,6 +323,7 @@ class Simulator:
         # (a fresh integrator call), so a step change of speed or flow costs accuracy nowhere.
         changes = np.flatnonzero(np.any(U[1:] != U[:-1], axis=1)) + 1 if self.solver != "rk4" else np.array([], int)
         boundaries = np.append(changes, n_steps)
+        bar = _progress_bar(n_steps * self.dt, model.name) if progress else None
         while k < n_steps:
             next_change = int(boundaries[np.searchsorted(boundaries, k, side="right")])
             m = min(self.steps_per_chunk, n_steps - k, next_change - k)
@@ -307,6 +342,10 @@ class Simulator:
                 if key in stats:
                     counters[key] = counters.get(key, 0) + stats[key]
             k += m
+            if bar is not None:
+                bar.update(m * self.dt)
+        if bar is not None:
+            bar.close()
         wall = _time.perf_counter() - start
 
         U_full = np.vstack([U[:1], U])
@@ -386,6 +425,16 @@ class _RK4Chunk:
         return {"nsteps": self._steps}
 
 
+def _progress_bar(total: float, desc: str):
+    """A tqdm bar over simulated seconds on standard error, shown only once a run has taken 1 s."""
+    import sys
+
+    from tqdm import tqdm
+    return tqdm(total=round(total, 9), desc=desc, unit="s", unit_scale=False, file=sys.stderr, delay=1.0,
+                dynamic_ncols=True, leave=False,
+                bar_format="{desc}: {percentage:3.0f}%|{bar}| {n:.0f}/{total:.0f} s simulated [{elapsed}<{remaining}]")
+
+
 def _last_line(err: Exception) -> str:
     """The innermost (last non-empty) line of a CasADi error: the solver's own message."""
     lines = [ln for ln in str(err).splitlines() if ln.strip()]
@@ -403,7 +452,32 @@ def simulator_for(model: SymbolicModel, oscillator_tool=None, **kwargs) -> "Simu
 
 def simulate(params: PlantParameters, coupling: str = "two-way", duration: float = 100.0, dt: float = 1e-3,
              rtol: float = 1e-7, atol: float = 1e-10, **kwargs) -> SimulationResult:
-    """One-call simulation of the seed-001 plant from rest (builds model and simulator)."""
+    """One-call simulation of the seed-001 plant from rest: builds the model and the simulator, runs.
+
+    Parameters
+    ----------
+    params : PlantParameters
+        E.g. ``get_preset("seed001").replace(wob=160e3, surface_speed=10.47)``.
+    coupling : {"two-way", "one-way", "none"}
+        Lateral-torsional coupling (default two-way, as ``stickslip simulate``; ``"none"``: torsion only,
+        about 50 times faster).
+    duration : float
+        Simulated time [s].
+    dt : float
+        Output step [s] (inputs are held over each step).
+    rtol, atol : float
+        CVODES tolerances.
+    **kwargs
+        Passed to :meth:`Simulator.run`: ``x0``, ``input_signal``, ``metadata``, ``progress``.
+
+    Returns
+    -------
+    SimulationResult
+        ``result["bit_speed"]`` gives a signal by name; :func:`toolbox.metrics.compute_metrics` its metrics.
+
+    For other plant structures (top drive, string elements, bit-rock law, oscillator) build the model
+    with :func:`toolbox.model.build_model` and use :class:`Simulator` (or :func:`simulator_for`).
+    """
     from .model import ModelConfig, build_model
     model = build_model(ModelConfig(coupling=coupling))
     return Simulator(model, dt=dt, rtol=rtol, atol=atol).run(params, duration, **kwargs)

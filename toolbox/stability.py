@@ -257,26 +257,35 @@ def plot_stability_maps(eig: EigenMap, ssi: SSIMap | None, path: str | Path, *, 
     if sa.shape[0] > 1 and sa.shape[1] > 1 and np.nanmin(sa) < 0 < np.nanmax(sa):
         ax.contour(eig.speed, eig.wob / 1e3, sa, levels=[0.0], colors="k", linewidths=1.2)
     hw = np.where(np.isfinite(eig.hopf_wob), eig.hopf_wob / 1e3, np.nan)
-    ax.plot(eig.speed, hw, "k--", label="Hopf: c_t + dT_bit/dphi' = 0")
+    ax.plot(eig.speed, hw, "k--")
     ax.set_ylim(eig.wob.min() / 1e3, eig.wob.max() / 1e3)
     ax.set_xlabel("top-drive speed [rad/s]")
     ax.set_ylabel("WOB [kN]")
-    ax.set_title("equilibrium: eigenvalue stability")
-    ax.legend(loc="upper right", fontsize=8)
+    ax.set_title("equilibrium: eigenvalue stability", fontsize=10)
+    from matplotlib.lines import Line2D
+    handles = [Line2D([], [], color="k", ls="--", label="Hopf: c_t + dT_bit/dphi' = 0 (left of it: unstable equilibrium)")]
     if ssi is not None:
         ax2 = axes[0, 1]
         mesh2 = ax2.pcolormesh(ssi.speed, ssi.wob / 1e3, ssi.ssi, shading="auto", cmap="viridis", vmin=0)
         fig.colorbar(mesh2, ax=ax2, label="SSI (max-min)/(2 mean) [-]")
         if ssi.ssi.shape[0] > 1 and ssi.ssi.shape[1] > 1 and np.nanmin(ssi.ssi) < ssi_level < np.nanmax(ssi.ssi):
             for a_ in (ax, ax2):
-                a_.contour(ssi.speed, ssi.wob / 1e3, ssi.ssi, levels=[ssi_level], colors="w" if a_ is ax2 else "m",
-                           linewidths=1.5, linestyles=":")
+                cs = a_.contour(ssi.speed, ssi.wob / 1e3, ssi.ssi, levels=[ssi_level], colors="w" if a_ is ax2 else "m",
+                                linewidths=1.5, linestyles=":")
+                a_.clabel(cs, fmt=f"SSI {ssi_level:g}", fontsize=8, inline=True)
+            handles.append(Line2D([], [], color="m", ls=":", lw=1.5,
+                                  label=f"simulated SSI = {ssi_level:g} (left of it: stick-slip from rest)"))
         ax2.plot(eig.speed, hw, "w--")
         ax2.set_ylim(ssi.wob.min() / 1e3, ssi.wob.max() / 1e3)
         ax2.set_xlim(ssi.speed.min(), ssi.speed.max())
         ax2.set_xlabel("top-drive speed [rad/s]")
         ax2.set_ylabel("WOB [kN]")
-        ax2.set_title(f"simulated from rest ({ssi.duration:g} s), dotted: SSI = {ssi_level}")
+        ax2.set_title(f"simulated from rest ({ssi.duration:g} s); dotted: SSI = {ssi_level:g}, dashed: Hopf",
+                      fontsize=10)
+    ax.legend(handles=handles, loc="upper right", fontsize=7, framealpha=0.9)
+    for a_ in axes.flat:  # rpm beside rad/s
+        top = a_.secondary_xaxis("top", functions=(lambda w: w * 30 / np.pi, lambda n: n * np.pi / 30))
+        top.set_xlabel("[rpm]")
     fig.tight_layout()
     fig.savefig(path, dpi=120)
     plt.close(fig)

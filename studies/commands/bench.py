@@ -10,12 +10,14 @@ def register(sub) -> None:
     p.add_argument("target", choices=("simulate", "closed-loop"),
                    help="what to benchmark: simulate (the open-loop plant against scipy) or closed-loop (the "
                         "runner against the open-loop plant, estimator update times)")
-    p.add_argument("--duration", type=finite_float, default=100.0, metavar="S", help="simulated time per case (100)")
+    p.add_argument("--duration", type=finite_float, default=100.0, metavar="S",
+                   help="simulated time per case [s], the oscillator section's too (100)")
     p.add_argument("--scipy-horizon", type=finite_float, default=10.0, metavar="S",
                    help="horizon of the scipy comparison for the coupled cases (10)")
     p.add_argument("--repeats", type=int, default=3, help="timed repeats, best kept (3)")
     p.add_argument("--no-scipy", action="store_true", help="skip the scipy comparison")
     p.add_argument("--json", action="store_true", help="print the report as JSON")
+    p.add_argument("--no-progress", action="store_true", help="no progress bar on standard error")
     p.set_defaults(func=run)
 
 
@@ -32,7 +34,7 @@ def run(args) -> int:
             print(bench_closed_loop.format_report(report))
         return 0
     report = bench_simulate.run(duration=args.duration, scipy_horizon=args.scipy_horizon, repeats=args.repeats,
-                                scipy=not args.no_scipy)
+                                scipy=not args.no_scipy, progress=not args.no_progress)
     extra = _extensions(args)
     if extra:
         report["extensions"] = extra
@@ -54,7 +56,7 @@ def _extensions(args) -> dict:
     if importlib.util.find_spec("studies.bench_oscillator") is None:
         return {}
     from studies import bench_oscillator
-    report = bench_oscillator.run(repeats=args.repeats)
+    report = bench_oscillator.run(repeats=args.repeats, duration=args.duration, progress=not args.no_progress)
     out["oscillator"] = report
     out["_text"]["oscillator"] = bench_oscillator.format_report(report)
     return out

@@ -70,3 +70,65 @@ def plant_parameters(args: argparse.Namespace) -> PlantParameters:
 def print_json(obj: Any) -> None:
     json.dump(jsonable(obj), sys.stdout, indent=2, sort_keys=False, allow_nan=False)
     sys.stdout.write("\n")
+
+
+RPM_PER_RAD_S = 30.0 / math.pi
+
+#: Order of the plain-text metrics: the creep fraction leads, since the tanh law creeps instead of stopping.
+_TEXT_ORDER = ("ssi", "stick_fraction_creep", "stick_fraction", "stick_slip_period", "mean_bit_speed", "min_bit_speed",
+               "max_bit_speed", "whirl_frequency_hz", "contact_fraction", "max_radial_displacement")
+_SKIP = ("stick_threshold", "creep_threshold", "contact_force_threshold", "window_start", "window_end")
+
+
+def format_metrics(summary: dict) -> str:
+    """Metrics as aligned text lines, each with its unit (rpm beside rad/s, mm beside m, % beside fractions).
+
+    ``stick_fraction_creep`` comes before ``stick_fraction``, and a zero ``stick_fraction`` of a
+    stick-slipping run says why (the bit creeps above the threshold instead of stopping).
+    """
+    from toolbox.metrics import METRIC_UNITS
+    stick, creep = summary.get("stick_threshold", 0.1), summary.get("creep_threshold", 0.5)
+    notes = {
+        "ssi": "stick-slip index (max - min) / (2 mean) of the bit speed",
+        "stick_fraction_creep": f"share of the window with the bit below {creep:g} rad/s "
+                                f"({creep * RPM_PER_RAD_S:.3g} rpm): the stick phase (the bit creeps)",
+        "stick_fraction": f"share below {stick:g} rad/s ({stick * RPM_PER_RAD_S:.2g} rpm)",
+        "stick_slip_period": "mean period of the stick-slip cycle",
+        "whirl_frequency_hz": "dominant whirl of the BHA (< 0: backward)",
+        "contact_fraction": "share of the window in wall contact",
+        "lateral_natural_frequency_hz": "Eq. 13 at the mean bit speed",
+        "rolling_frequency_hz": "Eq. 14: backward rolling at the mean bit speed",
+    }
+    min_speed = summary.get("min_bit_speed")
+    if (summary.get("stick_fraction") == 0 and summary.get("stick_fraction_creep") and min_speed is not None
+            and min_speed > stick):
+        notes["stick_fraction"] += (f"; 0 because the bit creeps at {min_speed:.2g} rad/s instead of stopping: "
+                                    "read stick_fraction_creep")
+    keys = [k for k in _TEXT_ORDER if k in summary] + [k for k in summary if k not in _TEXT_ORDER]
+    lines = []
+    for key in keys:
+        if key in _SKIP:
+            continue
+        value, unit = summary[key], METRIC_UNITS.get(key, "")
+        text = _with_unit(value, unit, percent="fraction" in key)
+        note = notes.get(key, "")
+        lines.append(f"  {key:<28} {text:<30} {note}".rstrip())
+    return "\n".join(lines)
+
+
+def _with_unit(value, unit: str, percent: bool = False) -> str:
+    """``value`` with its unit: rad/s with rpm, m with mm, a fraction with %, "-" for undefined."""
+    if value is None:
+        return "-"
+    if isinstance(value, bool) or not isinstance(value, (int, float)):
+        return str(value)
+    v = float(value)
+    if unit == "rad/s":
+        return f"{v:.4g} rad/s ({v * RPM_PER_RAD_S:.4g} rpm)"
+    if unit == "m":
+        return f"{v:.4g} m ({v * 1e3:.4g} mm)"
+    if percent:
+        return f"{v:.3g} ({100 * v:.3g} %)"
+    if unit in ("", "-"):
+        return f"{v:.4g}" if isinstance(value, float) else str(value)
+    return f"{v:.4g} {unit}"

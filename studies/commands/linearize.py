@@ -12,7 +12,12 @@ from .common import add_plant_options, finite_float, plant_parameters, print_jso
 
 
 def register(sub) -> None:
-    p = sub.add_parser("linearize", help="linear model (A, B, C, D) at an operating point -> .mat/.json/.npz")
+    p = sub.add_parser("linearize", help="linear model (A, B, C, D) at an operating point -> .mat/.json/.npz",
+                       description="Exact linearisation at the steady drilling equilibrium, written as "
+                                   "stickslip.LinearModel/1 (docs/formats.md). Defaults: preset seed001, 220 kN at "
+                                   "12.57 rad/s, torsion only (--coupling none; `stickslip simulate` defaults to "
+                                   "two-way), the ideal speed source (--top-drive speed), all inputs and outputs. "
+                                   "Writes only the --out file.")
     add_plant_options(p)
     for a in p._actions:  # classical design starts from the torsional plant
         if a.dest == "coupling":

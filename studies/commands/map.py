@@ -25,7 +25,13 @@ def _range(values, flag: str) -> np.ndarray:
 
 
 def register(sub) -> None:
-    p = sub.add_parser("map", help="stability map over WOB x speed: eigenvalues and simulated SSI")
+    p = sub.add_parser("map", help="stability map over WOB x speed: eigenvalues and simulated SSI",
+                       description="Eigenvalue stability of the steady drilling equilibrium (with the analytic Hopf "
+                                   "boundary) beside the SSI simulated from rest, over a WOB x top-drive speed grid. "
+                                   "Defaults: torsion only (--coupling none; `stickslip simulate` defaults to "
+                                   "two-way), 100-250 kN x 4-16 rad/s (38-153 rpm), 60 s per point; writes "
+                                   "eigen_map.npz, ssi_map.npz, stability_map.png and map.json into ./out/map "
+                                   "unless --out says otherwise.")
     add_plant_options(p, operating=False)
     p.add_argument("--wob-range", nargs=3, type=finite_float, default=[100e3, 250e3, 4], metavar=("MIN", "MAX", "N"),
                    help="WOB grid of the SSI map [N] (default 100e3 250e3 4)")
@@ -35,10 +41,11 @@ def register(sub) -> None:
                    help="points per axis of the eigenvalue map over the same ranges (default 41)")
     p.add_argument("--duration", type=finite_float, default=60.0, help="simulated time per SSI point [s] (default 60)")
     p.add_argument("--coupling", choices=("none", "one-way", "two-way"), default="none",
-                   help="coupling of the simulated runs (default none: fast torsion-only)")
+                   help="coupling of the simulated runs (default: none, fast torsion-only; the eigen map "
+                        "is always torsional)")
     p.add_argument("--elements", type=int, default=1, help="string elements N (default 1)")
     p.add_argument("--no-sim", action="store_true", help="eigenvalue map only")
-    p.add_argument("--out", default="out/map", help="output directory (default out/map)")
+    p.add_argument("--out", default="out/map", help="output directory (default: ./out/map)")
     p.add_argument("--json", action="store_true", help="print the maps as JSON")
     from .benchmark import add_sweep_options
     add_sweep_options(p)

@@ -4,14 +4,19 @@ from __future__ import annotations
 
 import time
 
-from .common import add_plant_options, finite_float, plant_parameters, print_json
+from .common import RPM_PER_RAD_S, add_plant_options, finite_float, format_metrics, plant_parameters, print_json
 
 METRIC_KEYS = ("ssi", "stick_fraction", "mean_bit_speed", "max_bit_speed", "min_bit_speed", "stick_slip_period",
                "whirl_frequency_hz", "contact_fraction", "max_radial_displacement")
 
 
 def register(sub) -> None:
-    p = sub.add_parser("simulate", help="simulate the drill string from rest and print stick-slip and whirl metrics")
+    p = sub.add_parser("simulate", help="simulate the drill string from rest and print stick-slip and whirl metrics",
+                       description="One run of the plant from rest on built-in defaults: preset seed001, 220 kN at "
+                                   "12.57 rad/s (120 rpm), two-way lateral-torsional coupling (--coupling; "
+                                   "`linearize`, `map` and `study classical-design` default to none, torsion "
+                                   "only), 100 s, metrics over the last 30 %%, SI units. Prints nothing to disk "
+                                   "unless --out is given.")
     add_plant_options(p)
     p.add_argument("--duration", type=finite_float, default=100.0, metavar="S", help="simulated time [s] (100)")
     p.add_argument("--window", type=finite_float, metavar="S",
@@ -19,8 +24,10 @@ def register(sub) -> None:
     p.add_argument("--dt", type=finite_float, default=1e-3, metavar="S", help="output step [s] (1e-3)")
     p.add_argument("--stick-threshold", type=finite_float, default=0.1, metavar="RAD_PER_S",
                    help="bit speed below which the bit counts as stuck [rad/s] (0.1)")
-    p.add_argument("--out", metavar="FILE", help="save the trajectory (FILE.npz + FILE.json)")
+    p.add_argument("--out", metavar="FILE", help="save the trajectory and its metrics (FILE.npz + FILE.json, see "
+                                                 "docs/formats.md) and its figure (FILE.png, as `stickslip plot`)")
     p.add_argument("--json", action="store_true", help="print one JSON object")
+    p.add_argument("--no-progress", action="store_true", help="no progress bar on standard error")
     # --- the oscillator in the plant (docs/oscillator-in-plant.md) ---
     p.add_argument("--flow", type=finite_float, metavar="L_PER_S",
                    help="mud flow through the torsional oscillator [L/s]; adds the bit below the tool and the "
@@ -76,11 +83,17 @@ def run(args) -> int:
         simulator = PulseSimulator(model, tool=tool, dt=args.dt)
     else:
         simulator = Simulator(model, dt=args.dt)
-    result = simulator.run(params, args.duration, metadata={"preset": args.preset})
+    result = simulator.run(params, args.duration, metadata={"preset": args.preset},
+                           progress=not getattr(args, "no_progress", False))
     wall = time.perf_counter() - start
     metrics = compute_metrics(result, window_start=args.duration - window,
                               stick_threshold=args.stick_threshold).as_dict()
-    saved = str(result.save(args.out)) if args.out else None
+    saved = figure = None
+    if args.out:
+        saved = result.save(args.out, metrics=metrics)
+        from toolbox.plotting import plot_result
+        figure = saved.with_suffix(".png")
+        plot_result(result, figure, window_start=args.duration - window)
 
     summary = {key: metrics.get(key) for key in METRIC_KEYS}
     summary.update({k: v for k, v in metrics.items() if k not in summary})
@@ -101,18 +114,10 @@ def run(args) -> int:
         print_json(summary)
         return 0
     op = params.operating
-    print(f"stickslip simulate: {model.name}, WOB {op.wob / 1e3:g} kN, top drive {op.surface_speed:g} rad/s, "
-          f"{args.duration:g} s from rest, metrics over the last {window:g} s")
-    for key, value in summary.items():
-        print(f"  {key:<28} {_fmt(value)}")
+    print(f"stickslip simulate: {model.name}, WOB {op.wob / 1e3:g} kN, top drive {op.surface_speed:.4g} rad/s "
+          f"({op.surface_speed * RPM_PER_RAD_S:.4g} rpm), {args.duration:g} s from rest, metrics over the last "
+          f"{window:g} s (t >= {args.duration - window:g} s)")
+    print(format_metrics(summary))
     if saved:
-        print(f"  trajectory saved to {saved} (+ .json)")
+        print(f"  trajectory and metrics saved to {saved} (+ .json), figure {figure}")
     return 0
-
-
-def _fmt(value) -> str:
-    if value is None:
-        return "-"
-    if isinstance(value, float):
-        return f"{value:.6g}"
-    return str(value)
