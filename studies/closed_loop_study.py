@@ -165,8 +165,11 @@ def make_estimator(name: str, options: dict | None = None):
     raise ValueError(f"unknown estimator '{name}' (known: {', '.join(estimator_names())})")
 
 
-def run_case(case: ClosedLoopCase, loop: ClosedLoop | None = None) -> CaseOutcome:
-    """Run one case and compute its KPIs (:func:`toolbox.metrics.closed_loop_metrics`)."""
+def run_case(case: ClosedLoopCase, loop: ClosedLoop | None = None, progress: bool = False) -> CaseOutcome:
+    """Run one case and compute its KPIs (:func:`toolbox.metrics.closed_loop_metrics`).
+
+    ``progress`` shows a bar over simulated time on standard error (tqdm).
+    """
     start = time.perf_counter()
     params = case.params if case.flow is None else case.params.replace(flow_rate=case.flow)
     tool = make_tool(case.tool_scale) if case.flow is not None else None
@@ -183,9 +186,19 @@ def run_case(case: ClosedLoopCase, loop: ClosedLoop | None = None) -> CaseOutcom
         if own is not None and abs(every * loop.sample_time - own) > 1e-9 * own:
             raise ValueError(f"controller '{case.controller}' samples at {own:g} s, not a multiple of the drive's "
                              f"{loop.sample_time:g} s")
+    bar = None
+    if progress:
+        import sys
+
+        from tqdm import tqdm
+        bar = tqdm(total=round(case.duration), unit="s sim", desc=case.controller, file=sys.stderr, dynamic_ncols=True)
     result = loop.run(controller, case.duration, estimator=estimator, seed=case.seed,
+                      progress=None if bar is None else (lambda t: bar.update(round(t) - bar.n)),
                       controller_every=every, computation_delay=case.computation_delay,
                       speed_setpoint=case.speed_setpoint, events=tuple(case.events))
+    if bar is not None:
+        bar.update(bar.total - bar.n)
+        bar.close()
     summary = closed_loop_metrics(result)
     slow = slow_view(result, case)
     if slow is not None:

@@ -54,6 +54,7 @@ def register(sub) -> None:
     p.add_argument("--out", metavar="DIR", help="write the log (closed_loop.npz/.json), summary.json and "
                                                 "closed_loop.png into DIR")
     p.add_argument("--json", action="store_true", help="print one JSON object")
+    p.add_argument("--no-progress", action="store_true", help="no progress bar on standard error")
     p.set_defaults(func=run)
 
 
@@ -97,7 +98,7 @@ def run(args: argparse.Namespace) -> int:
         oscillator=(args.oscillator or "pulses") if flow is not None else "off",
         tool_scale=1.0 if args.tool_scale is None else args.tool_scale, duration=args.duration, seed=args.seed,
         controller_every=args.controller_every, computation_delay=args.computation_delay)
-    outcome = run_case(case)
+    outcome = run_case(case, progress=not args.json and not args.no_progress)
     summary = outcome.summary
     files = []
     if args.out:
