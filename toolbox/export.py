@@ -156,8 +156,22 @@ def _mat_text(value) -> str:
 
 
 def load_linear_model(path: str | Path) -> LoadedLinearModel:
-    """Read a file written by :func:`save_linear_model` (any of the three formats)."""
-    path = Path(path)
+    """Read a file written by :func:`save_linear_model` (any of the three formats).
+
+    A truncated or altered file is refused with a ``ValueError`` naming it, never half-loaded.
+    """
+    import zipfile
+    try:
+        return _load_linear_model(Path(path))
+    except (KeyError, IndexError, TypeError, OSError, EOFError, zipfile.BadZipFile, json.JSONDecodeError) as err:
+        raise ValueError(f"{path}: damaged linear model file ({type(err).__name__}: {err})") from None
+    except ValueError as err:
+        if str(err).startswith(str(path)):
+            raise
+        raise ValueError(f"{path}: damaged linear model file ({err})") from None
+
+
+def _load_linear_model(path: Path) -> LoadedLinearModel:
     suffix = path.suffix.lower()
     if suffix not in FORMATS:
         raise ValueError(f"{path}: unknown format '{path.suffix}' (use one of {', '.join(FORMATS)})")

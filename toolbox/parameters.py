@@ -239,6 +239,15 @@ class OperatingPoint(_Validated):
     flow_rate: float = _p("m^3/s", "seed 000 (20-30 L/s)", "mud flow through the oscillator (default constant input)",
                           nonnegative=True, default=0.0)
 
+    def _check(self) -> None:
+        # Unit slips: the values are SI; a flow in L/s or a speed in rpm would run silently wrong.
+        if self.flow_rate > 0.2:
+            raise ParameterError(f"flow_rate = {self.flow_rate:g} m^3/s: beyond any rig's pumps (0.2 m^3/s = 200 L/s); "
+                                 f"the parameter is in m^3/s: did you mean {self.flow_rate * 1e-3:g}?")
+        if self.surface_speed > 30.0:
+            raise ParameterError(f"surface_speed = {self.surface_speed:g} rad/s ({self.surface_speed * 30 / math.pi:.0f} "
+                                 "rpm): beyond any top drive (30 rad/s); the parameter is in rad/s")
+
 
 def tucker_wang_torque(speed, wob: float, b0: float, b1: float, b2: float, b3: float):
     """Tucker-Wang bit torque [N m] at bit speed ``speed`` [rad/s] (Eq. 8).

@@ -30,6 +30,9 @@ __all__ = ["IntegrationError", "SimulationResult", "Simulator", "simulate", "sim
 
 SOLVERS = ("cvodes", "idas", "rk4")
 
+#: Largest result (states, outputs, inputs and their working copies) a run may allocate [bytes].
+MAX_RESULT_BYTES = 4 * 2**30
+
 
 def jit_options() -> dict:
     """CasADi options that JIT-compile a Function with the system C compiler.
@@ -164,18 +167,40 @@ class SimulationResult:
         The stored metrics are in the JSON (``"metrics"``); recompute them with
         :func:`toolbox.metrics.compute_metrics` for another window.
         """
+        import zipfile
         path = Path(path)
         if path.suffix != ".npz":
             path = path.with_suffix(".npz")
-        meta = json.loads(path.with_suffix(".json").read_text())
-        if meta.get("format") != "stickslip.SimulationResult/1":
+        try:
+            meta = json.loads(path.with_suffix(".json").read_text())
+        except (OSError, json.JSONDecodeError) as err:
+            raise ValueError(f"{path.with_suffix('.json')}: cannot read a simulation result ({err})") from None
+        if not isinstance(meta, dict) or meta.get("format") != "stickslip.SimulationResult/1":
             raise ValueError(f"{path.with_suffix('.json')}: not a stickslip simulation result")
-        with np.load(path, allow_pickle=False) as data:
-            arrays = {k: data[k] for k in ("time", "states", "outputs", "inputs")}
+        try:
+            with np.load(path, allow_pickle=False) as data:
+                arrays = {k: data[k] for k in ("time", "states", "outputs", "inputs")}
+            names = {k: tuple(meta[k]) for k in ("state_names", "state_units", "output_names", "output_units",
+                                                  "input_names", "input_units")}
+            extra = (meta["parameters"], meta["model"], meta["stats"])
+        except (OSError, KeyError, ValueError, zipfile.BadZipFile, EOFError) as err:
+            raise ValueError(f"{path}: damaged simulation result ({type(err).__name__}: {err})") from None
+        # Never half-loaded: every array must have one row per time and one column per name.
+        n = arrays["time"].shape[0] if arrays["time"].ndim == 1 else -1
+        for key, cols in (("states", "state_names"), ("outputs", "output_names"), ("inputs", "input_names")):
+            a = arrays[key]
+            if n < 0 or a.ndim != 2 or a.shape != (n, len(names[cols])):
+                raise ValueError(f"{path}: damaged simulation result: '{key}' has shape {a.shape}, expected "
+                                 f"({n}, {len(names[cols])}) for {n} times and {len(names[cols])} {cols}")
+        if len(names["state_units"]) != len(names["state_names"]) or \
+                len(names["output_units"]) != len(names["output_names"]) or \
+                len(names["input_units"]) != len(names["input_names"]):
+            raise ValueError(f"{path.with_suffix('.json')}: damaged simulation result: names and units disagree")
+        if n > 1 and not np.all(np.diff(arrays["time"]) > 0):
+            raise ValueError(f"{path}: damaged simulation result: times are not increasing")
         return cls(arrays["time"], arrays["states"], arrays["outputs"], arrays["inputs"],
-                   tuple(meta["state_names"]), tuple(meta["state_units"]), tuple(meta["output_names"]),
-                   tuple(meta["output_units"]), tuple(meta["input_names"]), tuple(meta["input_units"]),
-                   meta["parameters"], meta["model"], meta["stats"])
+                   names["state_names"], names["state_units"], names["output_names"], names["output_units"],
+                   names["input_names"], names["input_units"], *extra)
 
 
 class Simulator:
@@ -306,6 +331,12 @@ class Simulator:
         n_steps = int(round(duration / self.dt))
         if n_steps < 1:
             raise ValueError(f"duration = {duration} s is shorter than one output step dt = {self.dt} s")
+        # Refuse up front a run whose result would not fit, instead of dying in numpy or CasADi later.
+        size = (n_steps + 1) * 8 * (model.nx + model.ny + model.nu + 1) * 2
+        if size > MAX_RESULT_BYTES:
+            raise ValueError(f"duration = {duration:g} s at dt = {self.dt:g} s is {n_steps + 1:.3g} samples, about "
+                             f"{size / 2**30:.3g} GiB of result; the limit is {MAX_RESULT_BYTES / 2**30:.0f} GiB: use a "
+                             "larger dt or run shorter pieces")
         t = self.dt * np.arange(n_steps + 1)
         U = self._input_matrix(input_signal, t, param_dict, n_steps)
         x = model.rest_state() if x0 is None else np.asarray(x0, float).ravel()

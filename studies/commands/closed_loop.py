@@ -5,7 +5,7 @@ from __future__ import annotations
 import argparse
 import math
 
-from .common import add_plant_options, finite_float, parse_overrides, plant_parameters, print_json
+from .common import add_plant_options, check_flow_lps, finite_float, parse_overrides, plant_parameters, print_json
 
 #: The JSON keys named in the closed-loop issue: a public contract.
 CLOSED_LOOP_KEYS = ("ssi", "stick_fraction", "mean_bit_speed", "bit_speed_error", "peak_surface_torque",
@@ -84,7 +84,7 @@ def run(args: argparse.Namespace) -> int:
     flow = None
     if args.flow is not None:
         pump = rig.pump
-        q = args.flow * 1e-3
+        q = check_flow_lps(args.flow) if args.flow >= 0 else args.flow * 1e-3
         if not (pump.min_flow <= q <= pump.max_flow):
             raise ValueError(f"--flow {args.flow:g} L/s lies outside the pump's range "
                              f"[{pump.min_flow * 1e3:g}, {pump.max_flow * 1e3:g}] L/s (the flag is in L/s)")

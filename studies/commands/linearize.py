@@ -8,7 +8,7 @@ operating point, same coupling and string).
 
 from __future__ import annotations
 
-from .common import add_plant_options, finite_float, plant_parameters, print_json
+from .common import add_plant_options, check_flow_lps, finite_float, plant_parameters, print_json
 
 
 def register(sub) -> None:
@@ -28,7 +28,8 @@ def register(sub) -> None:
     p.add_argument("--top-drive", choices=("speed", "torque", "speed-loop"), default="speed",
                    help="ideal speed source (default), torque-driven inertia, or inertia with the PI speed loop")
     p.add_argument("--bit-rock", choices=("tucker-wang", "stribeck"), default="tucker-wang")
-    p.add_argument("--flow", type=finite_float, help="mud flow [m^3/s] (needs --oscillator averaged)")
+    p.add_argument("--flow", type=finite_float, metavar="L_PER_S",
+                   help="mud flow [L/s], as on every command (needs --oscillator averaged)")
     p.add_argument("--oscillator", choices=("off", "averaged"), default="off",
                    help="averaged oscillator model (adds the flow input; needs toolbox/averaged.py)")
     p.add_argument("--bit-dof", action="store_true", help="bit + bit-sub inertia below the tool")
@@ -57,7 +58,7 @@ def run(args) -> int:
         raise ValueError("--flow needs --oscillator averaged (the plain model has no flow input)")
     params = plant_parameters(args)
     if args.flow is not None:
-        params = params.replace(flow_rate=args.flow)
+        params = params.replace(flow_rate=check_flow_lps(args.flow))
     cfg = ModelConfig(coupling=args.coupling, bit_rock=args.bit_rock, string_elements=args.elements,
                       top_drive=args.top_drive, bit_dof=args.bit_dof or args.oscillator == "averaged",
                       oscillator=args.oscillator)

@@ -2,7 +2,7 @@
 
 from __future__ import annotations
 
-from .common import finite_float, print_json
+from .common import check_flow_lps, finite_float, print_json
 
 PRESETS = ("seed000",)
 
@@ -35,8 +35,7 @@ def run(args) -> int:
     from toolbox.oscillator import oscillator_summary
     if not args.flow > 0:
         raise ValueError(f"--flow {args.flow:g} L/s: must be > 0")
-    if args.flow > 1000:
-        raise ValueError(f"--flow {args.flow:g} L/s is implausibly large (the flag is in L/s)")
+    check_flow_lps(args.flow)
     tool = make_tool(args.preset, args.scale)
     summary = oscillator_summary(tool, args.flow)
     summary = {"flow_lps": float(args.flow), **summary}

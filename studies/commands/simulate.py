@@ -4,7 +4,8 @@ from __future__ import annotations
 
 import time
 
-from .common import RPM_PER_RAD_S, add_plant_options, finite_float, format_metrics, plant_parameters, print_json
+from .common import (RPM_PER_RAD_S, add_plant_options, check_flow_lps, finite_float, format_metrics, plant_parameters,
+                     print_json)
 
 METRIC_KEYS = ("ssi", "stick_fraction", "mean_bit_speed", "max_bit_speed", "min_bit_speed", "stick_slip_period",
                "whirl_frequency_hz", "contact_fraction", "max_radial_displacement")
@@ -63,9 +64,9 @@ def run(args) -> int:
     if oscillator != "off" and flow_lps is None:
         raise ValueError(f"--oscillator {oscillator} needs --flow L_PER_S")
     if flow_lps is not None:
-        if not 0 <= flow_lps <= 200:
-            raise ValueError(f"--flow {flow_lps:g} L/s: must lie in [0, 200] L/s")
-        params = params.replace(flow_rate=flow_lps * 1e-3)
+        params = params.replace(flow_rate=check_flow_lps(flow_lps))
+    elif getattr(args, "tool_scale", 1.0) != 1.0:
+        raise ValueError("--tool-scale needs --flow L_PER_S (without a flow there is no oscillator)")
     if not getattr(args, "tool_scale", 1.0) > 0:
         raise ValueError(f"--tool-scale {args.tool_scale:g}: must be > 0")
     bit_dof = bool(getattr(args, "bit_dof", False)) or oscillator == "pulses"
