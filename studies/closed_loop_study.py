@@ -24,8 +24,9 @@ from toolbox.parameters import PlantParameters, seed001
 from toolbox.rig import RigParameters
 from toolbox.serialization import jsonable
 
-__all__ = ["ClosedLoopCase", "CaseOutcome", "run_case", "slow_view", "make_controller", "make_estimator", "make_tool", "controller_names",
-           "estimator_names", "write_outputs", "plot_closed_loop", "format_summary"]
+__all__ = ["ClosedLoopCase", "CaseOutcome", "run_case", "slow_view", "make_controller", "make_estimator",
+           "make_tool", "controller_names", "estimator_names", "write_outputs", "plot_closed_loop",
+           "format_summary"]
 
 BASELINE_NAMES = ("stiff-pi", "softspeed", "ztorque", "oscillator-only")
 LINEAR_MPC_NAMES = ("lmpc",)
