@@ -87,6 +87,7 @@ class ClosedLoopCase:
         Drive samples per controller step; ``None``: the controller's own ``sample_time`` (MPC), else 1.
     computation_delay : int
     events : tuple of ParameterEvent
+    faults : tuple of toolbox.rig.SensorFault
     speed_setpoint : float, callable or None
     controller_options : dict
         Keyword options for the controller's factory (e.g. an MPC's horizon).
@@ -109,6 +110,7 @@ class ClosedLoopCase:
     controller_every: int | None = None
     computation_delay: int = 1
     events: tuple = ()
+    faults: tuple = ()
     speed_setpoint: Any = None
     controller_options: dict = field(default_factory=dict)
     label: str = ""
@@ -196,7 +198,7 @@ def run_case(case: ClosedLoopCase, loop: ClosedLoop | None = None, progress: boo
     result = loop.run(controller, case.duration, estimator=estimator, seed=case.seed,
                       progress=None if bar is None else (lambda t: bar.update(round(t) - bar.n)),
                       controller_every=every, computation_delay=case.computation_delay,
-                      speed_setpoint=case.speed_setpoint, events=tuple(case.events))
+                      speed_setpoint=case.speed_setpoint, events=tuple(case.events), faults=tuple(case.faults))
     if bar is not None:
         bar.update(bar.total - bar.n)
         bar.close()
@@ -338,5 +340,6 @@ def _case_dict(case: ClosedLoopCase) -> dict:
     d["design_params"] = None if case.design_params is None else case.design_params.as_dict()
     d["rig"] = case.rig.as_dict()
     d["events"] = [{"t": e.t, "changes": dict(e.changes)} for e in case.events if isinstance(e, ParameterEvent)]
+    d["faults"] = [dataclasses.asdict(f) for f in case.faults]
     d["speed_setpoint"] = None if case.speed_setpoint is None else repr(case.speed_setpoint)
     return d

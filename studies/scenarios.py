@@ -32,6 +32,12 @@ Scenario file (SI units; rpm where the key says so)::
     t = 50.0
     rpm = 60.0
 
+    [[faults]]                  # sensor faults (toolbox.rig.SensorFault): hold | zero | offset | spike
+    signal = "surface_torque"
+    t_start = 50.0
+    t_end = 52.0
+    kind = "hold"
+
 An unknown key or a bad value is refused with the file, the key and the reason
 (:class:`ScenarioError`).  Strategy files hold ``[strategy.NAME]`` tables with ``controller``,
 ``estimator``, ``flow_lps``, ``tool_scale``, ``oscillator``, ``description`` and ``options``.
@@ -49,7 +55,7 @@ from typing import Any
 from toolbox.closed_loop import ParameterEvent
 from toolbox.model import COUPLINGS
 from toolbox.parameters import ParameterError, PlantParameters, get_preset
-from toolbox.rig import RigParameters
+from toolbox.rig import RigParameters, SensorFault
 
 from .closed_loop_study import ClosedLoopCase
 
@@ -99,6 +105,7 @@ class Scenario:
     rig: dict = field(default_factory=dict)
     events: tuple = ()
     setpoints: tuple = ()              # ((t, rad/s), ...)
+    faults: tuple = ()                 # toolbox.rig.SensorFault
     source: str = ""
 
     def plant_parameters(self, preset: str = "seed001") -> PlantParameters:
@@ -119,11 +126,13 @@ class Scenario:
                 "speed": self.speed, "coupling": self.coupling, "string_elements": self.string_elements,
                 "bit_rock": self.bit_rock, "seed": self.seed, "window": self.window, "parameters": self.parameters,
                 "rig": self.rig, "events": [{"t": e.t, "set": dict(e.changes)} for e in self.events],
-                "setpoints": [list(s) for s in self.setpoints], "source": self.source}
+                "setpoints": [list(s) for s in self.setpoints],
+                "faults": [{"signal": f.signal, "t_start": f.t_start, "t_end": f.t_end, "kind": f.kind, "value": f.value}
+                           for f in self.faults], "source": self.source}
 
 
 _SCENARIO_KEYS = {"name", "description", "duration", "wob", "rpm", "speed", "coupling", "string_elements", "bit_rock",
-                  "seed", "window", "parameters", "rig", "events", "setpoint"}
+                  "seed", "window", "parameters", "rig", "events", "setpoint", "faults"}
 
 
 def _number(where: str, key: str, value: Any, *, positive: bool = False, nonnegative: bool = False) -> float:
@@ -228,10 +237,25 @@ def scenario_from_dict(data: dict, where: str = "<scenario>") -> Scenario:
         v = (_number(where, f"{label}.rpm", sp["rpm"], positive=True) * RPM if "rpm" in sp
              else _number(where, f"{label}.speed", sp["speed"], positive=True))
         setpoints.append((t, v))
+    faults = []
+    raw_faults = data.get("faults", [])
+    if not isinstance(raw_faults, list):
+        raise ScenarioError(f"{where}: 'faults' must be an array of tables ([[faults]])")
+    for i, f in enumerate(raw_faults):
+        label = f"faults[{i}]"
+        if not isinstance(f, dict) or set(f) - {"signal", "t_start", "t_end", "kind", "value"}:
+            raise ScenarioError(f"{where}: '{label}' takes signal, t_start, t_end, kind and value")
+        try:
+            faults.append(SensorFault(f.get("signal", ""), f.get("t_start", -1.0), f.get("t_end", -1.0),
+                                      f.get("kind", "hold"), f.get("value", 0.0)))
+        except ParameterError as err:
+            raise ScenarioError(f"{where}: '{label}': {err}") from None
+        if faults[-1].t_start >= duration:
+            raise ScenarioError(f"{where}: '{label}.t_start' = {faults[-1].t_start:g} s: must be < 'duration'")
     return Scenario(name=name, description=str(data.get("description", "")), duration=duration, wob=wob, speed=speed,
                     coupling=coupling, string_elements=n, bit_rock=bit_rock, seed=seed, window=window,
                     parameters=dict(params), rig=dict(rig), events=tuple(events), setpoints=tuple(sorted(setpoints)),
-                    source=where)
+                    faults=tuple(faults), source=where)
 
 
 def load_scenario(path: str | Path) -> Scenario:
@@ -341,7 +365,7 @@ def case_for(scenario: Scenario, strategy: Strategy, **overrides) -> ClosedLoopC
                   coupling=scenario.coupling, bit_rock=scenario.bit_rock, string_elements=scenario.string_elements,
                   flow=flow, oscillator=strategy.oscillator if flow is not None else "off",
                   tool_scale=strategy.tool_scale, duration=scenario.duration, seed=scenario.seed,
-                  events=scenario.events, speed_setpoint=scenario.speed_setpoint(),
+                  events=scenario.events, faults=scenario.faults, speed_setpoint=scenario.speed_setpoint(),
                   controller_options=dict(strategy.options), label=f"{scenario.name}/{strategy.name}")
     kwargs.update(overrides)
     return ClosedLoopCase(**kwargs)

@@ -358,3 +358,63 @@ def test_runner_refuses_bad_input(params):
         loop.run(Scripted(torque=lambda t: 0.0, speed=lambda t: 1.0), 1.0)
     with pytest.raises(ValueError, match="GiB"):
         loop.run(stiff_pi_controller(params), 1e9)
+
+
+# ------------------------------------------------------------------------------------------------
+# Sensor faults
+# ------------------------------------------------------------------------------------------------
+def test_sensor_faults_reach_the_measurement(quiet_loop, params):
+    """hold freezes the last good reading, zero reads 0, offset adds, spike hits one sample; the truth is
+    untouched and the log holds what the controller saw."""
+    from toolbox.rig import SensorFault
+    faults = [SensorFault("surface_torque", 20.0, 21.0, "hold"), SensorFault("top_drive_speed", 22.0, 22.5, "zero"),
+              SensorFault("surface_torque", 24.0, 25.0, "offset", 3000.0),
+              SensorFault("standpipe_pressure", 26.0, 26.01, "spike", 1e6)]
+    clean = quiet_loop.run(make_baseline("softspeed", params), 27.0, flow_setpoint=0.02)
+    r = quiet_loop.run(make_baseline("softspeed", params), 27.0, flow_setpoint=0.02, faults=faults,
+                       controller_every=1)
+    k = lambda t: int(round(t / 0.01))  # noqa: E731
+    tq = r["measured.surface_torque"]
+    assert np.all(tq[k(20.0):k(21.0)] == tq[k(20.0) - 1])
+    assert np.all(r["measured.top_drive_speed"][k(22.0):k(22.5)] == 0.0)
+    assert r["measured.top_drive_speed"][k(22.5)] > 10.0
+    # the offset acts on what the controller sees (the plant then moves too): compare with the true torque
+    off = tq[k(24.0):k(25.0)] - r["surface_torque"][k(24.0):k(25.0)]
+    assert np.all(off > 2900.0)
+    p = r["measured.standpipe_pressure"]
+    assert p[k(26.0)] - clean["measured.standpipe_pressure"][k(26.0)] == pytest.approx(1e6, rel=1e-9)
+    assert p[k(26.0) + 1] == pytest.approx(clean["measured.standpipe_pressure"][k(26.0) + 1], rel=1e-12)
+    np.testing.assert_array_equal(r.plant.states[:k(20.0)], clean.plant.states[:k(20.0)])
+    assert r.meta["faults"][0]["kind"] == "hold"
+    with pytest.raises(ParameterError, match="fault kind"):
+        SensorFault("surface_torque", 1.0, 2.0, "melt")
+
+
+def test_ekf_innovation_gate_catches_a_spike_and_a_dropout(params):
+    """The EKF beside the stiff PI (stick-slip: the torque swings by ~10 kN m per cycle).
+
+    A 20 kN m spike on the torque is rejected by the innovation gate at its sample (one rejection, the estimate
+    stays consistent). A 3 s frozen torque reading in the middle of a slip is caught: the gate rejects, the
+    estimate is flagged inconsistent within 0.5 s and consistent again within 10 s of the end of the fault.
+    In steady drilling a frozen reading is indistinguishable from the truth (within the 200 N m noise) and
+    harmless, so the dropout is placed where the torque moves.
+    """
+    from controllers.estimation import EKF
+    from toolbox.rig import SensorFault
+    loop = ClosedLoop(TORSION, params)
+    base = loop.run(stiff_pi_controller(params), 60.0)
+    t = base.time
+    # a moment of fast torque change after 40 s: the fault starts there
+    rate = np.abs(np.gradient(base["surface_torque"], t))
+    t0 = float(t[np.argmax(np.where(t > 40, rate, 0))]) - 0.2
+    spike = SensorFault("surface_torque", 30.0, 30.01, "spike", 20e3)
+    dropout = SensorFault("surface_torque", t0, t0 + 3.0, "hold")
+    ekf = EKF()
+    r = loop.run(stiff_pi_controller(params), t0 + 20.0, estimator=ekf, faults=[spike, dropout])
+    ok = r.estimate_consistent
+    assert np.all(ok[(r.time > 25) & (r.time < t0)])                # the spike alone does not flip it
+    assert ekf.counters["rejected"] >= 1
+    during = (r.time >= t0) & (r.time < t0 + 0.5)
+    assert not np.all(ok[during])
+    after = r.time > t0 + 3.0 + 10.0
+    assert np.all(ok[after])

@@ -46,7 +46,8 @@ def short_scenario(tmp_path):
 def test_shipped_library_loads_and_covers_the_issue():
     lib = scenario_library()
     assert {"startup-severe", "wob-step", "formation-change", "setpoint-change", "off-bottom", "noisy-sensors",
-            "telemetry-delay", "startup-severe-two-way", "startup-severe-n10"} <= set(lib)
+            "telemetry-delay", "startup-severe-two-way", "startup-severe-n10", "sensor-dropout"} <= set(lib)
+    assert lib["sensor-dropout"].faults[0].kind == "hold" and lib["sensor-dropout"].faults[1].value == 20e3
     assert lib["wob-step"].wob == 160e3 and lib["wob-step"].events[0].changes == {"wob": 260e3}
     assert lib["formation-change"].events[0].changes["b0"] == pytest.approx(1.3 * 0.0239, rel=1e-3)
     sp = lib["setpoint-change"].speed_setpoint()
@@ -69,6 +70,10 @@ def test_shipped_library_loads_and_covers_the_issue():
     ('name = "x"\nduration = 10.0\nwob = 1e5\nrpm = 100\n[[setpoint]]\nt = 2.0', "'setpoint[0]'"),
     ('name = "x"\nduration = "ten"\nwob = 1e5\nrpm = 100', "expected a number"),
     ('name = "x" duration', "not valid TOML"),
+    ('name = "x"\nduration = 10.0\nwob = 1e5\nrpm = 100\n[[faults]]\nsignal = "bit"\nt_start = 1.0\nt_end = 2.0',
+     "fault signal 'bit'"),
+    ('name = "x"\nduration = 10.0\nwob = 1e5\nrpm = 100\n[[faults]]\nsignal = "surface_torque"\nt_start = 3.0\n'
+     't_end = 2.0', "need 0 <= t_start < t_end"),
 ])
 def test_bad_scenario_files_are_refused_with_file_key_and_reason(tmp_path, text, fragment):
     path = tmp_path / "bad.toml"

@@ -41,7 +41,7 @@ import numpy as np
 
 from .model import ModelConfig, SymbolicModel, build_model
 from .parameters import ParameterError, PlantParameters
-from .rig import (DiscretePI, RigParameters, TelemetryChannel, lag_coefficient, rate_limit, rated_flow,
+from .rig import (DiscretePI, RigParameters, SensorFault, TelemetryChannel, lag_coefficient, rate_limit, rated_flow,
                   standpipe_pressure)
 from .serialization import jsonable
 from .simulation import IntegrationError, SimulationResult, simulator_for
@@ -534,7 +534,8 @@ class ClosedLoop:
     def run(self, controller: ControllerProtocol, duration: float, *, estimator: Any = None, seed: int = 0,
             controller_every: int = 1, computation_delay: int = 1, speed_setpoint=None, flow_setpoint=None,
             events: Sequence[ParameterEvent] = (), x0: np.ndarray | None = None,
-            progress: Callable[[float], None] | None = None) -> ClosedLoopResult:
+            progress: Callable[[float], None] | None = None,
+            faults: Sequence[SensorFault] = ()) -> ClosedLoopResult:
         """Run the loop for ``duration`` seconds from ``x0`` (default: rest).
 
         Parameters
@@ -559,6 +560,9 @@ class ClosedLoop:
             Initial plant state.
         progress : callable, optional
             Called with the simulated time now and then (about every simulated second).
+        faults : sequence of SensorFault
+            Sensor faults injected into the measurements (dropouts, lost signals, biases, spikes); the
+            log's ``measured`` columns hold the faulty readings the controller saw.
         """
         rig, ts, model = self.rig, self.sample_time, self.model
         if not (math.isfinite(duration) and duration > 0):
@@ -655,6 +659,11 @@ class ClosedLoop:
         status, message = "completed", ""
         event_i = 0
         event_samples: list[int] = []
+        faults = tuple(faults)
+        for fault in faults:
+            if not isinstance(fault, SensorFault):
+                raise ValueError(f"faults: {fault!r} is not a toolbox.rig.SensorFault")
+        last_good = {"top_drive_speed": w0, "surface_torque": 0.0, "standpipe_pressure": 0.0}
         next_progress = 1.0
         wall0 = _time.perf_counter()
         k_last = n - 1
@@ -673,10 +682,18 @@ class ClosedLoop:
             accel = (speed_filtered - speed_filtered_prev) / ts if k else 0.0
             telemetry.push(t, float(x[i_bit]))
             sample = telemetry.poll(t)
-            meas = Measurement(t=t, top_drive_speed=speed_filtered + speed_noise[k],
-                               surface_torque=torque_filtered - J_td * accel + torque_noise[k],
+            readings = {"top_drive_speed": speed_filtered + speed_noise[k],
+                        "surface_torque": torque_filtered - J_td * accel + torque_noise[k],
+                        "standpipe_pressure": pressure_noise[k] + self.standpipe_pressure(flow)}
+            for fault in faults:
+                readings[fault.signal] = fault.apply(t, readings[fault.signal], last_good[fault.signal], ts)
+            for fault in faults:
+                if not fault.t_start <= t < fault.t_end:
+                    last_good[fault.signal] = readings[fault.signal]
+            meas = Measurement(t=t, top_drive_speed=readings["top_drive_speed"],
+                               surface_torque=readings["surface_torque"],
                                motor_torque=motor_torque, flow=flow,
-                               standpipe_pressure=pressure_noise[k] + self.standpipe_pressure(flow),
+                               standpipe_pressure=readings["standpipe_pressure"],
                                bit_speed_sample=None if sample is None else sample[0],
                                bit_speed_sample_time=None if sample is None else sample[1])
             pressure[k] = self.standpipe_pressure(flow)
@@ -802,6 +819,7 @@ class ClosedLoop:
                 "first_controller_error": first_error, "rated_flow": self.rated_flow, "rig": self.rig.as_dict(),
                 "config": dataclasses.asdict(self.config),
                 "events": [{"t": e.t, "changes": dict(e.changes)} for e in events],
+                "faults": [dataclasses.asdict(f) for f in faults],
                 "tool": getattr(self.tool, "name", type(self.tool).__name__) if self.tool is not None else None}
         return ClosedLoopResult(
             time=time, plant=plant, measured=measured[:m], downhole=downhole[:m], requested=requested[:m],

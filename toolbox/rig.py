@@ -22,7 +22,7 @@ from .parameters import ParameterError, _p, _Validated
 
 __all__ = ["DriveParameters", "PumpParameters", "SensorParameters", "TelemetryParameters", "RigParameters",
            "DiscretePI", "lag_coefficient", "rate_limit", "standpipe_pressure", "rated_flow",
-           "TelemetryChannel"]
+           "TelemetryChannel", "SensorFault", "FAULT_SIGNALS", "FAULT_KINDS"]
 
 _THIS = "this toolbox (docs/closed-loop.md)"
 
@@ -265,3 +265,49 @@ class TelemetryChannel:
         self._pending = [s for s in self._pending if s[0] > t + eps]
         _, taken, value = arrived[-1]
         return value, taken
+
+
+#: Measured signals a fault can hit, and what a fault does to them.
+FAULT_SIGNALS = ("top_drive_speed", "surface_torque", "standpipe_pressure")
+FAULT_KINDS = ("hold", "zero", "offset", "spike")
+
+
+@dataclass(frozen=True)
+class SensorFault:
+    """A sensor fault injected into the measurements on ``[t_start, t_end)`` [s].
+
+    ``kind``: ``hold`` (the reading freezes at its last good value: a dropout that the drive does not
+    flag), ``zero`` (the reading falls to 0: a lost signal), ``offset`` (``value`` is added: a bias,
+    a miscalibration) or ``spike`` (``value`` is added at the single sample nearest ``t_start``).
+    ``value`` is in the signal's SI unit.
+    """
+
+    signal: str
+    t_start: float
+    t_end: float
+    kind: str = "hold"
+    value: float = 0.0
+
+    def __post_init__(self) -> None:
+        if self.signal not in FAULT_SIGNALS:
+            raise ParameterError(f"fault signal {self.signal!r}: must be one of {', '.join(FAULT_SIGNALS)}")
+        if self.kind not in FAULT_KINDS:
+            raise ParameterError(f"fault kind {self.kind!r}: must be one of {', '.join(FAULT_KINDS)}")
+        for name in ("t_start", "t_end", "value"):
+            v = getattr(self, name)
+            if isinstance(v, bool) or not isinstance(v, (int, float)) or not math.isfinite(v):
+                raise ParameterError(f"fault {name} = {v!r}: must be a finite number")
+        if not 0 <= self.t_start < self.t_end:
+            raise ParameterError(f"fault interval [{self.t_start:g}, {self.t_end:g}) s: need 0 <= t_start < t_end")
+
+    def apply(self, t: float, reading: float, last_good: float, sample_time: float) -> float:
+        """The faulty reading at ``t`` (``reading`` itself outside the fault)."""
+        if self.kind == "spike":
+            return reading + self.value if abs(t - self.t_start) < 0.5 * sample_time else reading
+        if not self.t_start - 1e-9 * sample_time <= t < self.t_end - 1e-9 * sample_time:
+            return reading
+        if self.kind == "hold":
+            return last_good
+        if self.kind == "zero":
+            return 0.0
+        return reading + self.value
