@@ -225,7 +225,7 @@ def slow_view(result: ClosedLoopResult, case: ClosedLoopCase) -> ClosedLoopResul
     pulse-resolved plant at a positive flow; ``None`` otherwise."""
     if case.flow is None or case.flow <= 0 or case.config().oscillator != "pulses":
         return None
-    from studies.oscillator_only import slow_result
+    from toolbox.metrics import slow_result
     period = float(make_tool(case.tool_scale).train_terms(case.flow)["period"])
     return dataclasses.replace(result, plant=slow_result(result.plant, period))
 

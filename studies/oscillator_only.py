@@ -32,6 +32,8 @@ from pathlib import Path
 
 import numpy as np
 
+from toolbox.metrics import slow_result, slow_speed  # noqa: F401  (slow_result: the study's public helper)
+
 FLOWS_LPS = (0.0, 15.0, 20.0, 25.0, 30.0, 35.0)
 SCALES = (1.0, 10.0, 100.0)
 LAWS = ("tucker-wang", "stribeck")
@@ -60,7 +62,7 @@ def add_arguments(parser) -> None:
     parser.add_argument("--flows", default=",".join(f"{q:g}" for q in FLOWS_LPS),
                         help="comma-separated flows [L/s] (0,15,20,25,30,35)")
     parser.add_argument("--json", action="store_true", help="print the report as JSON")
-    from studies.commands.benchmark import add_sweep_options
+    from studies.sweep import add_sweep_options
     add_sweep_options(parser)
 
 
@@ -75,7 +77,7 @@ def _floats(text: str, name: str) -> tuple:
 
 
 def main(args) -> int:
-    from studies.commands.benchmark import check_sweep_options
+    from studies.sweep import check_sweep_options
     from studies.commands.common import print_json
     check_sweep_options(args)
     laws = tuple(t.strip() for t in args.laws.split(",") if t.strip())
@@ -128,17 +130,6 @@ def _pulse_simulator(law: str, scale: float):
         return PulseSimulator(model, tool=tool, jit=True)
     except Exception:  # no C compiler: the virtual machine is slower but gives the same numbers
         return PulseSimulator(model, tool=tool)
-
-
-def slow_result(result, window_s: float):
-    """A copy of ``result`` whose ``bit_speed`` output is the slow bit speed (moving average over
-    ``window_s``, one oscillator cycle): the stick-slip metrics of the slow motion, without the
-    fast dither of the impacts (which the 1 ms output grid samples at random phases)."""
-    import dataclasses
-    from toolbox.averaged import slow_speed
-    outputs = result.outputs.copy()
-    outputs[:, result.output_names.index("bit_speed")] = slow_speed(result, window_s)
-    return dataclasses.replace(result, outputs=outputs)
 
 
 def _case(payload) -> dict:
@@ -252,7 +243,6 @@ def validate_averaged(duration: float = 10.0, laws=LAWS, scales=(1.0, 100.0),
     the averaging) and with a rigid bit (the slow model for control); and, for scale, the
     oscillator's own effect (pulses vs the same plant without the tool).
     """
-    from toolbox.averaged import slow_speed
     from toolbox.model import ModelConfig, build_model
     from toolbox.simulation import Simulator
     rows = []

@@ -6,7 +6,7 @@ the run is the benchmark on that one scenario (same KPIs, same report files, in 
 
 from __future__ import annotations
 
-from studies.commands.benchmark import add_sweep_options, check_sweep_options
+from studies.sweep import add_sweep_options, check_sweep_options
 from studies.commands.common import print_json
 
 __all__ = ["add_arguments", "main"]

@@ -31,7 +31,8 @@ from typing import Any, Callable, Iterable, Sequence
 
 from toolbox.serialization import jsonable
 
-__all__ = ["SweepCase", "SweepReport", "run_sweep", "load_results", "case_key"]
+__all__ = ["SweepCase", "SweepReport", "run_sweep", "load_results", "case_key", "add_sweep_options",
+           "check_sweep_options"]
 
 
 def case_key(*parts: Any) -> str:
@@ -218,3 +219,19 @@ def load_results(out_dir: str | Path, keys: Iterable[str] | None = None) -> dict
         if data is not None:
             out[p.stem] = data
     return out
+
+
+def add_sweep_options(p) -> None:
+    """--workers, --scheduler, --no-progress, --fresh: how a sweep runs (studies/sweep.py)."""
+    p.add_argument("--workers", type=int, default=None, metavar="N",
+                   help="local worker processes (default: one per core)")
+    p.add_argument("--scheduler", metavar="ADDRESS",
+                   help="run the cases on a Dask distributed cluster at ADDRESS (e.g. tcp://127.0.0.1:8786)")
+    p.add_argument("--no-progress", action="store_true", help="no progress bar")
+    p.add_argument("--fresh", action="store_true",
+                   help="run every case again (default: skip the cases already done in --out)")
+
+
+def check_sweep_options(args) -> None:
+    if args.workers is not None and args.workers < 1:
+        raise ValueError(f"--workers {args.workers}: must be >= 1")

@@ -988,7 +988,7 @@ def parse_points(text: str) -> tuple[tuple[float, float], ...]:
 
 def add_arguments(p) -> None:
     """Options of ``stickslip study tool-sizing``."""
-    from studies.commands.benchmark import add_sweep_options
+    from studies.sweep import add_sweep_options
     from studies.commands.common import finite_float
     p.description = ("Search the smallest impact tool (x the seed-000 tool's inertias) that removes stick-slip from "
                      "start-up, alone (stiff PI + flow) and with the SoftSpeed-like PI, per operating point, flow and "
@@ -1044,7 +1044,7 @@ def _options(args) -> dict:
 
 def main(args) -> int:
     """``stickslip study tool-sizing``: run the search, write the report, print the answer."""
-    from studies.commands.benchmark import check_sweep_options
+    from studies.sweep import check_sweep_options
     from studies.commands.common import print_json
     check_sweep_options(args)
     opts = _options(args)

@@ -72,7 +72,7 @@ def test_plain_simulator_refuses_pulse_resolved_models():
     # A variable-step BDF steps over 0.1 ms impacts and silently loses them (tests/test_oscillator_plant.py
     # shows it): the plain Simulator refuses such a model; simulator_for picks the pulse-aware one.
     from toolbox.pulse_simulation import PulseSimulator
-    from toolbox.simulation import simulator_for
+    from toolbox.pulse_simulation import simulator_for
     model = build_model(ModelConfig(coupling="none", bit_dof=True, oscillator="pulses"))
     with pytest.raises(ValueError, match="PulseSimulator"):
         Simulator(model)

@@ -16,7 +16,8 @@ Three pieces (docs/oscillator-in-plant.md derives and validates them):
 * :class:`ScaledTool` -- a tool whose impulses are ``scale`` times those of another (same timing,
   same pulse widths, so ``scale`` times the peak torque): the "tool scaled up" of the study.
 * The pulse-resolved plant's simulator lives in :mod:`toolbox.pulse_simulation`
-  (:class:`~toolbox.pulse_simulation.PulseSimulator`).
+  (:class:`~toolbox.pulse_simulation.PulseSimulator`); the slow bit speed of a result (the dither
+  averaged out) is a metric, :func:`toolbox.metrics.slow_speed` (re-exported here).
 """
 
 from __future__ import annotations
@@ -28,7 +29,7 @@ from typing import Any
 import casadi as ca
 import numpy as np
 
-from .simulation import SimulationResult
+from .metrics import slow_speed  # noqa: F401  (re-exported: the slow bit speed is a metric of a result)
 
 __all__ = [
     "OSCILLATOR_MIN_FLOW",
@@ -314,25 +315,3 @@ def averaged_bit_torque(law: str, bit_speed, params, flow: float, tool: Any) -> 
     out = np.asarray(fn(speeds[None, :], float(flow), pv[:, None])).ravel()
     return out if np.ndim(bit_speed) else float(out[0])
 
-
-# ------------------------------------------------------------------------------------------------
-# Slow bit speed
-# ------------------------------------------------------------------------------------------------
-def slow_speed(result: SimulationResult, window_s: float, signal: str = "bit_speed") -> np.ndarray:
-    """Centred moving average of ``signal`` over ``window_s`` seconds (one oscillator cycle).
-
-    The ends, where the window does not fit, use the part that does.
-    """
-    x = np.asarray(result[signal], float)
-    n = max(1, int(round(window_s / result.dt)))
-    c = np.concatenate([[0.0], np.cumsum(x)])
-    idx = np.arange(len(x))
-    lo = np.clip(idx - n // 2, 0, len(x))
-    hi = np.clip(lo + n, 0, len(x))
-    lo = np.clip(hi - n, 0, len(x))
-    return (c[hi] - c[lo]) / np.maximum(hi - lo, 1)
-
-
-# ------------------------------------------------------------------------------------------------
-# Pulse-aware simulator
-# ------------------------------------------------------------------------------------------------

@@ -44,7 +44,8 @@ from .parameters import ParameterError, PlantParameters
 from .rig import (DiscretePI, RigParameters, SensorFault, TelemetryChannel, lag_coefficient, rate_limit, rated_flow,
                   standpipe_pressure)
 from .serialization import jsonable
-from .simulation import IntegrationError, SimulationResult, simulator_for
+from .pulse_simulation import simulator_for
+from .simulation import IntegrationError, SimulationResult
 
 __all__ = ["Measurement", "Command", "Estimate", "ControlContext", "ControllerProtocol", "EstimatorProtocol",
            "ClosedLoop", "ClosedLoopResult", "ParameterEvent", "TRUTH", "ACTUATORS", "MEASUREMENT_NAMES",

@@ -42,6 +42,8 @@ __all__ = [
     "Metrics",
     "compute_metrics",
     "closed_loop_metrics",
+    "slow_speed",
+    "slow_result",
     "whirl_spectrogram",
     "whirl_frequency",
     "stick_slip_period",
@@ -588,3 +590,30 @@ def closed_loop_metrics(result, window_start: float | None = None, stick_thresho
     out["motor_torque_limited_samples"] = int(np.sum(result["limit.motor_torque_limit"]))
     out["status"] = result.status
     return out
+
+
+# ------------------------------------------------------------------------------------------------
+# The slow bit speed (the oscillator's dither averaged out)
+# ------------------------------------------------------------------------------------------------
+def slow_speed(result, window_s: float, signal: str = "bit_speed") -> np.ndarray:
+    """Centred moving average of ``signal`` over ``window_s`` seconds (one oscillator cycle), shape (n,).
+
+    The ends, where the window does not fit, use the part that does.
+    """
+    x = np.asarray(result[signal], float)
+    n = max(1, int(round(window_s / result.dt)))
+    c = np.concatenate([[0.0], np.cumsum(x)])
+    idx = np.arange(len(x))
+    lo = np.clip(idx - n // 2, 0, len(x))
+    hi = np.clip(lo + n, 0, len(x))
+    lo = np.clip(hi - n, 0, len(x))
+    return (c[hi] - c[lo]) / np.maximum(hi - lo, 1)
+
+
+def slow_result(result, window_s: float):
+    """A copy of a :class:`~toolbox.simulation.SimulationResult` whose ``bit_speed`` output is the slow bit
+    speed (moving average over ``window_s``, one oscillator cycle): the stick-slip metrics of the slow motion,
+    without the fast dither of the impacts (which an output grid samples at random phases)."""
+    outputs = result.outputs.copy()
+    outputs[:, result.output_names.index("bit_speed")] = slow_speed(result, window_s)
+    return dataclasses.replace(result, outputs=outputs)

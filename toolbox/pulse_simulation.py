@@ -3,7 +3,7 @@
 A variable-step BDF integrator steps straight over the tool's 0.1-0.2 ms impacts unless
 something tells it that a pulse is coming; :class:`PulseSimulator` does, without restarting
 the integrator at every impact (see its docstring).  :class:`~toolbox.simulation.Simulator`
-refuses such models; :func:`toolbox.simulation.simulator_for` picks this class for them.
+refuses such models; :func:`simulator_for` picks the right simulator for any model.
 """
 
 from __future__ import annotations
@@ -17,7 +17,7 @@ import numpy as np
 from .averaged import effective_flow
 from .simulation import SimulationResult, Simulator
 
-__all__ = ["PulseSimulator"]
+__all__ = ["PulseSimulator", "simulator_for"]
 
 
 class PulseSimulator(Simulator):
@@ -115,3 +115,15 @@ def _with_funnel(model, tool: Any, gain: float):
     return dataclasses.replace(
         model, name=model.name, x=ca.vertcat(model.x, z), rhs=ca.vertcat(model.rhs, gain * gate * zdot),
         state_names=model.state_names + ("pulse_funnel",), state_units=model.state_units + ("s",), _cache={})
+
+
+def simulator_for(model, oscillator_tool=None, **kwargs) -> Simulator:
+    """The right simulator for ``model``: :class:`PulseSimulator` when it resolves oscillator impacts,
+    :class:`~toolbox.simulation.Simulator` otherwise.  ``kwargs`` go to the constructor.
+
+    (It lives here, above both simulators, so that :mod:`toolbox.simulation` does not reach up for this
+    module: imports flow down, from simulation to the model.)
+    """
+    if "oscillator_phase" in model.state_names:
+        return PulseSimulator(model, tool=oscillator_tool, **kwargs)
+    return Simulator(model, **kwargs)

@@ -26,7 +26,7 @@ from .model import SymbolicModel
 from .parameters import PlantParameters
 from .serialization import jsonable
 
-__all__ = ["IntegrationError", "SimulationResult", "Simulator", "simulate", "simulator_for", "jit_options"]
+__all__ = ["IntegrationError", "SimulationResult", "Simulator", "simulate", "jit_options"]
 
 SOLVERS = ("cvodes", "idas", "rk4")
 
@@ -235,7 +235,8 @@ class Simulator:
         A pulse-resolved oscillator model (``oscillator="pulses"``) has 0.1 ms impacts that a
         variable-step BDF steps straight over, silently losing them: such models are refused
         unless this is set (to demonstrate the effect).  Use
-        :class:`toolbox.pulse_simulation.PulseSimulator`, or :func:`simulator_for`, which picks it.
+        :class:`toolbox.pulse_simulation.PulseSimulator`, or :func:`toolbox.pulse_simulation.simulator_for`, which
+        picks it.
     """
 
     _resolves_pulses = False  # PulseSimulator sets this
@@ -247,7 +248,8 @@ class Simulator:
             raise ValueError(f"solver = {solver!r}: must be one of {', '.join(SOLVERS)}")
         if "oscillator_phase" in model.state_names and not (self._resolves_pulses or allow_stepping_over_pulses):
             raise ValueError(f"{model.name} resolves each oscillator impact (0.1 ms pulses) and a plain Simulator "
-                             "steps over them: use toolbox.pulse_simulation.PulseSimulator (or simulator_for(model))")
+                             "steps over them: use toolbox.pulse_simulation.PulseSimulator (or "
+                             "toolbox.pulse_simulation.simulator_for(model))")
         if not (np.isfinite(dt) and dt > 0):
             raise ValueError(f"dt = {dt!r} s: must be finite and > 0")
         if not (rtol > 0 and atol > 0):
@@ -472,15 +474,6 @@ def _last_line(err: Exception) -> str:
     return lines[-1] if lines else type(err).__name__
 
 
-def simulator_for(model: SymbolicModel, oscillator_tool=None, **kwargs) -> "Simulator":
-    """The right simulator for ``model``: :class:`~toolbox.pulse_simulation.PulseSimulator` when it
-    resolves oscillator impacts, :class:`Simulator` otherwise.  ``kwargs`` go to the constructor."""
-    if "oscillator_phase" in model.state_names:
-        from .pulse_simulation import PulseSimulator
-        return PulseSimulator(model, tool=oscillator_tool, **kwargs)
-    return Simulator(model, **kwargs)
-
-
 def simulate(params: PlantParameters, coupling: str = "two-way", duration: float = 100.0, dt: float = 1e-3,
              rtol: float = 1e-7, atol: float = 1e-10, **kwargs) -> SimulationResult:
     """One-call simulation of the seed-001 plant from rest: builds the model and the simulator, runs.
@@ -507,7 +500,7 @@ def simulate(params: PlantParameters, coupling: str = "two-way", duration: float
         ``result["bit_speed"]`` gives a signal by name; :func:`toolbox.metrics.compute_metrics` its metrics.
 
     For other plant structures (top drive, string elements, bit-rock law, oscillator) build the model
-    with :func:`toolbox.model.build_model` and use :class:`Simulator` (or :func:`simulator_for`).
+    with :func:`toolbox.model.build_model` and use :class:`Simulator` (or :func:`toolbox.pulse_simulation.simulator_for`).
     """
     from .model import ModelConfig, build_model
     model = build_model(ModelConfig(coupling=coupling))

@@ -4,18 +4,9 @@ from __future__ import annotations
 
 import time
 
+from studies.sweep import add_sweep_options, check_sweep_options
+
 from .common import print_json
-
-
-def add_sweep_options(p) -> None:
-    """--workers, --scheduler, --no-progress, --fresh: how a sweep runs (studies/sweep.py)."""
-    p.add_argument("--workers", type=int, default=None, metavar="N",
-                   help="local worker processes (default: one per core)")
-    p.add_argument("--scheduler", metavar="ADDRESS",
-                   help="run the cases on a Dask distributed cluster at ADDRESS (e.g. tcp://127.0.0.1:8786)")
-    p.add_argument("--no-progress", action="store_true", help="no progress bar")
-    p.add_argument("--fresh", action="store_true",
-                   help="run every case again (default: skip the cases already done in --out)")
 
 
 def register(sub) -> None:
@@ -55,8 +46,3 @@ def run(args) -> int:
           f"{report['skipped_done']} already done, {report['failed_runs']} failed; {report['wall_time_s']:.1f} s. "
           f"Report in {args.out}/benchmark.md")
     return 0
-
-
-def check_sweep_options(args) -> None:
-    if args.workers is not None and args.workers < 1:
-        raise ValueError(f"--workers {args.workers}: must be >= 1")

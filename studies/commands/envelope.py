@@ -2,7 +2,7 @@
 
 from __future__ import annotations
 
-from .benchmark import add_sweep_options, check_sweep_options
+from studies.sweep import add_sweep_options, check_sweep_options
 from .common import print_json
 
 

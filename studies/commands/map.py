@@ -47,7 +47,7 @@ def register(sub) -> None:
     p.add_argument("--no-sim", action="store_true", help="eigenvalue map only")
     p.add_argument("--out", default="out/map", help="output directory (default: ./out/map)")
     p.add_argument("--json", action="store_true", help="print the maps as JSON")
-    from .benchmark import add_sweep_options
+    from studies.sweep import add_sweep_options
     add_sweep_options(p)
     p.set_defaults(func=run)
 
@@ -89,7 +89,7 @@ def _ssi_map_parallel(args, params, wob, speed, config, dt, out: Path):
 def run(args) -> int:
     from toolbox.model import ModelConfig
 
-    from .benchmark import check_sweep_options
+    from studies.sweep import check_sweep_options
     check_sweep_options(args)
     from toolbox.stability import eigen_stability_map, plot_stability_maps
     wob = _range(args.wob_range, "--wob-range")

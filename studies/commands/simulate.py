@@ -104,7 +104,7 @@ def run(args) -> int:
     if oscillator == "pulses" and flow_lps:
         # stick-slip of the slow motion: bit speed averaged over one oscillator cycle (the impacts'
         # sub-millisecond dither is sampled at random phases by the output grid)
-        from studies.oscillator_only import slow_result
+        from toolbox.metrics import slow_result
         period = float(tool.train_terms(flow_lps * 1e-3)["period"])
         slow = compute_metrics(slow_result(result, period), window_start=args.duration - window,
                                stick_threshold=args.stick_threshold)
