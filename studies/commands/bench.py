@@ -7,9 +7,10 @@ from .common import finite_float, print_json
 
 def register(sub) -> None:
     p = sub.add_parser("bench", help="benchmarks (wall times and ratios measured in one run)")
-    p.add_argument("target", choices=("simulate", "closed-loop"),
+    p.add_argument("target", choices=("simulate", "closed-loop", "sweep"),
                    help="what to benchmark: simulate (the open-loop plant against scipy) or closed-loop (the "
-                        "runner against the open-loop plant, estimator update times)")
+                        "runner against the open-loop plant, estimator update times) or sweep (the PI envelope on the "
+                        "process pool against a local Dask cluster)")
     p.add_argument("--duration", type=finite_float, default=100.0, metavar="S",
                    help="simulated time per case [s], the oscillator section's too (100)")
     p.add_argument("--scipy-horizon", type=finite_float, default=10.0, metavar="S",
@@ -25,6 +26,14 @@ def run(args) -> int:
     from studies import bench_simulate
     if args.duration <= 0 or args.scipy_horizon <= 0 or args.repeats < 1:
         raise ValueError("--duration and --scipy-horizon must be > 0, --repeats >= 1")
+    if args.target == "sweep":
+        from studies import bench_sweep
+        report = bench_sweep.run(duration=args.duration)
+        if args.json:
+            print_json(report)
+        else:
+            print(bench_sweep.format_report(report))
+        return 0
     if args.target == "closed-loop":
         from studies import bench_closed_loop
         report = bench_closed_loop.run(duration=args.duration, repeats=args.repeats)
