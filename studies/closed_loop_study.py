@@ -30,6 +30,9 @@ __all__ = ["ClosedLoopCase", "CaseOutcome", "run_case", "slow_view", "make_contr
 
 BASELINE_NAMES = ("stiff-pi", "softspeed", "ztorque", "oscillator-only")
 LINEAR_MPC_NAMES = ("lmpc",)
+NMPC_NAMES = ("nmpc", "nmpc-speed")
+#: The MPCs' defaults on the command line: the real-time iteration, a 4 s horizon, a 0.1 s step.
+MPC_DEFAULTS = {"solver": "rti", "horizon": 4.0, "mpc_step": 0.1}
 
 
 def _optional(module: str):
@@ -45,8 +48,7 @@ def _optional(module: str):
 def controller_names() -> tuple[str, ...]:
     """Every controller the toolbox can build by name."""
     mpc = _optional("controllers.mpc")
-    extra = tuple(getattr(mpc, "CONTROLLER_NAMES", ())) if mpc is not None else ()
-    return BASELINE_NAMES + LINEAR_MPC_NAMES + extra
+    return BASELINE_NAMES + LINEAR_MPC_NAMES + (NMPC_NAMES if mpc is not None else ())
 
 
 _ESTIMATOR_CLASSES = {"ekf": "EKF", "mhe": "MHE"}
@@ -150,10 +152,25 @@ def make_controller(name: str, params: PlantParameters, *, flow: float | None = 
         return make_baseline(name, params, flow=flow, string_elements=string_elements)
     if name == "lmpc":
         from controllers.linear_mpc import LinearMPC, LinearMPCSettings
+        solver = options.pop("solver", "osqp")
+        if solver != "osqp":
+            raise ValueError(f"lmpc solves its QP with OSQP; --solver {solver} is for the NMPC")
+        if "mpc_step" in options:
+            options["sample_time"] = options.pop("mpc_step")
         return LinearMPC(params, LinearMPCSettings(**options))
-    mpc = _optional("controllers.mpc")
-    if mpc is not None and name in getattr(mpc, "CONTROLLER_NAMES", ()):
-        return mpc.make_controller(name, params, **options)
+    if name in NMPC_NAMES and _optional("controllers.mpc") is not None:
+        from controllers.mpc import NMPCController, NMPCSettings
+        opts = {**MPC_DEFAULTS, **options}
+        step = float(opts.pop("mpc_step"))
+        if not (math.isfinite(step) and 0.05 - 1e-12 <= step <= 0.1 + 1e-12):
+            raise ValueError(f"--mpc-step {step:g} s: the NMPC's step must lie in [0.05, 0.1] s")
+        if opts["horizon"] < 2 * step:
+            raise ValueError(f"--horizon {opts['horizon']:g} s: must hold at least two steps of {step:g} s")
+        if opts["solver"] not in ("ipopt", "rti", "sqp", "fatrop"):
+            raise ValueError(f"--solver {opts['solver']!r}: must be one of ipopt, rti, sqp, fatrop")
+        controller = NMPCController(NMPCSettings(**opts), drive_flow=name == "nmpc")
+        controller.sample_time = step     # the runner's case builder reads it (controller_every)
+        return controller
     raise ValueError(f"unknown controller '{name}' (known: {', '.join(controller_names())})")
 
 

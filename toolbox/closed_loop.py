@@ -652,6 +652,7 @@ class ClosedLoop:
         active = Command()                  # the command in force (ZOH)
         pending: list[tuple[int, Command]] = []
         delay_samples = computation_delay * controller_every
+        controller_period = controller_every * ts
         drives_speed, drives_torque = "speed_reference" in drives, "motor_torque" in drives
         drives_flow = "flow" in drives
         counters = {"flow_clipped_by_rating": 0, "flow_clipped_by_range": 0, "flow_rate_limited": 0,
@@ -744,10 +745,13 @@ class ClosedLoop:
             if k == n - 1:
                 break
             # 4. actuators
+            # A limit "acts" when it changes what a controller asked for over its own sample: the torque at
+            # the limit (however it got there: the runner's clip or a controller's own saturation), or a
+            # reference or flow the rate limiter cannot reach within one controller sample.
             if drives_torque:
                 demand = active.motor_torque if active.motor_torque is not None else 0.0
                 motor_torque = min(max(demand, -limit), limit)
-                limits[k, 0] = motor_torque != demand
+                limits[k, 0] = abs(motor_torque) >= limit
                 applied_ref = np.nan
             else:
                 target = active.speed_reference if (drives_speed and active.speed_reference is not None) else sp
@@ -755,16 +759,16 @@ class ClosedLoop:
                 clipped = min(max(target, lo), hi)
                 limits[k, 2] = clipped != target
                 new_ref = rate_limit(speed_ref, clipped, d.speed_reference_rate_limit, ts)
-                limits[k, 1] = new_ref != clipped
+                limits[k, 1] = abs(clipped - speed_ref) > d.speed_reference_rate_limit * controller_period * (1 + 1e-9)
                 speed_ref = new_ref
                 motor_torque, saturated = drive_pi.step(speed_ref - meas.top_drive_speed)
-                limits[k, 0] = saturated
+                limits[k, 0] = saturated or abs(motor_torque) >= limit
                 applied_ref = speed_ref
             q_target = active.flow if (drives_flow and active.flow is not None) else ctx.flow_setpoint(t)
             q_range = min(max(q_target, pump.min_flow), pump.max_flow)
             limits[k, 3] = q_range != q_target
             q_rate = rate_limit(flow, q_range, pump.flow_rate_limit, ts)
-            limits[k, 4] = q_rate != q_range
+            limits[k, 4] = abs(q_range - flow) > pump.flow_rate_limit * controller_period * (1 + 1e-9)
             flow = min(q_rate, self.rated_flow)
             limits[k, 5] = flow != q_rate
             applied[k] = (applied_ref, motor_torque, flow)

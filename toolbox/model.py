@@ -53,7 +53,7 @@ def softplus(s):
 
 
 TOP_DRIVES = ("speed", "torque", "speed-loop")
-OSCILLATOR_MODES = ("off", "pulses", "averaged")
+OSCILLATOR_MODES = ("off", "pulses", "averaged", "tabulated")
 
 
 @dataclass(frozen=True)
@@ -78,10 +78,12 @@ class ModelConfig:
         ``speed-loop``: the same with a built-in PI speed loop, input ``speed_reference``.
     bit_dof : bool
         Add a bit + bit-sub inertia below the BHA, linked by the tool's spring and damper.
-    oscillator : {"off", "pulses", "averaged"}
+    oscillator : {"off", "pulses", "averaged", "tabulated"}
         Hydraulic torsional oscillator: ``pulses`` resolves each impact (phase state,
         needs ``bit_dof``); ``averaged`` replaces the bit-rock law by its average over the
-        impact-induced dither (toolbox/averaged.py).  Both add the input ``flow`` [m^3/s].
+        impact-induced dither (toolbox/averaged.py); ``tabulated`` uses a bit-torque law passed
+        to :func:`build_model` as ``bit_torque_law`` (e.g. a B-spline table of the averaged law,
+        controllers/prediction.py).  All add the input ``flow`` [m^3/s].
     disturbance_input : bool
         Add the input ``bit_torque_disturbance`` [N m], an external torque on the bit (positive
         in the drilling direction): e.g. an oscillator torque for frequency responses.
@@ -229,7 +231,7 @@ def _index(names: tuple[str, ...], name: str, kind: str) -> int:
 
 
 def build_model(config: ModelConfig | None = None, parameter_names: tuple[str, ...] | None = None,
-                oscillator_tool=None) -> SymbolicModel:
+                oscillator_tool=None, bit_torque_law=None) -> SymbolicModel:
     """Build the symbolic plant.
 
     Parameters
@@ -242,6 +244,11 @@ def build_model(config: ModelConfig | None = None, parameter_names: tuple[str, .
     oscillator_tool : optional
         The oscillator (toolbox.oscillator) when ``config.oscillator != "off"``; its
         characteristics enter as constants, the flow as an input.
+    bit_torque_law : callable, optional
+        Required by (and only allowed with) ``config.oscillator == "tabulated"``:
+        ``bit_torque_law(law, bit_speed, P, flow) -> T_bit`` [N m], with ``law`` the configured
+        bit-rock law name, ``bit_speed`` [rad/s] and ``flow`` [m^3/s] CasADi SX and ``P`` the
+        mapping parameter name -> SX symbol.  It replaces the bit-rock law at the bit.
 
     Returns
     -------
@@ -250,10 +257,13 @@ def build_model(config: ModelConfig | None = None, parameter_names: tuple[str, .
     from .bitrock import bit_rock_torque
 
     config = config or ModelConfig()
+    if (config.oscillator == "tabulated") != (bit_torque_law is not None):
+        raise ValueError("oscillator = 'tabulated' needs a bit_torque_law (and a bit_torque_law needs "
+                         f"oscillator = 'tabulated'; got oscillator = {config.oscillator!r})")
     if parameter_names is None:
         from .parameters import seed001
         parameter_names = tuple(seed001().names())
-    if config.oscillator != "off" and oscillator_tool is None:
+    if config.oscillator in ("pulses", "averaged") and oscillator_tool is None:
         from .oscillator import seed000
         oscillator_tool = seed000()
     p = ca.SX.sym("p", len(parameter_names))
@@ -348,6 +358,8 @@ def build_model(config: ModelConfig | None = None, parameter_names: tuple[str, .
     if config.oscillator == "averaged":
         from .averaged import averaged_bit_torque_expr
         T_bit = averaged_bit_torque_expr(config.bit_rock, bit_speed, P, flow, oscillator_tool)
+    elif config.oscillator == "tabulated":
+        T_bit = bit_torque_law(config.bit_rock, bit_speed, P, flow)
     else:
         T_bit = bit_rock_torque(config.bit_rock, bit_speed, P)
 

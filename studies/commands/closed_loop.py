@@ -29,6 +29,13 @@ def register(sub) -> None:
     p.add_argument("--estimator", choices=estimator_names(), default="none",
                    help="estimator beside the controller (default: none); 'truth' hands the controller the "
                         "true state")
+    p.add_argument("--solver", choices=("ipopt", "rti", "fatrop", "sqp"), default=None,
+                   help="NMPC solver: rti (real-time iteration, SQP with HPIPM; default), ipopt (the reference), "
+                        "fatrop, sqp (full SQP)")
+    p.add_argument("--horizon", type=finite_float, default=None, metavar="S",
+                   help="MPC prediction horizon [s] (default 4)")
+    p.add_argument("--mpc-step", type=finite_float, default=None, metavar="S",
+                   help="MPC step = controller sample time [s] (default 0.1; the NMPC takes 0.05-0.1)")
     p.add_argument("--flow", type=finite_float, metavar="L_PER_S",
                    help="mud flow [L/s]: adds the bit below the torsional oscillator, its pulses resolved "
                         "(unless --oscillator says otherwise), at this constant flow")
@@ -92,12 +99,21 @@ def run(args: argparse.Namespace) -> int:
     if args.duration / rig.drive.drive_sample_time > 5e7:
         raise ValueError(f"--duration {args.duration:g} s is {args.duration / rig.drive.drive_sample_time:.3g} "
                          "drive samples: too long for one run")
+    options = {}
+    for key in ("solver", "horizon", "mpc_step"):
+        value = getattr(args, key)
+        if value is not None:
+            if args.controller not in ("nmpc", "nmpc-speed", "lmpc"):
+                raise ValueError(f"--{key.replace('_', '-')} is for the MPCs (nmpc, nmpc-speed, lmpc), not "
+                                 f"{args.controller}")
+            options[key] = value
     case = ClosedLoopCase(
         controller=args.controller, estimator=args.estimator, params=params, rig=rig, coupling=args.coupling,
         bit_rock=args.bit_rock, string_elements=args.string_elements, flow=flow,
         oscillator=(args.oscillator or "pulses") if flow is not None else "off",
         tool_scale=1.0 if args.tool_scale is None else args.tool_scale, duration=args.duration, seed=args.seed,
-        controller_every=args.controller_every, computation_delay=args.computation_delay)
+        controller_every=args.controller_every, computation_delay=args.computation_delay,
+        controller_options=options)
     outcome = run_case(case, progress=not args.json and not args.no_progress)
     summary = outcome.summary
     files = []

@@ -1,0 +1,836 @@
+"""Nonlinear MPC on the top drive's speed reference and the oscillator's flow (issue 8).
+
+:class:`NMPCController` drives ``("speed_reference", "flow")`` (``nmpc``); with ``drive_flow=False``
+it drives only ``("speed_reference",)`` and predicts with the flow the runner holds (``nmpc-speed``),
+to measure what the flow channel adds.  Every weight and limit is a named field of
+:class:`NMPCSettings`; docs/mpc.md gives the formulation, the defaults' reasons and the measurements.
+
+Formulation (multiple shooting, ``N = horizon / Ts`` intervals of the controller sample ``Ts``):
+
+* prediction model: :mod:`controllers.prediction` -- ``build_model`` with the torsional string, the top
+  drive with its inertia and PI speed loop, and the oscillator through the tabulated averaged law;
+  the augmented state carries the speed reference ``r`` and the flow ``q``; the inputs are their rates
+  ``r'``, ``q'`` (held over an interval: the rig's rate limiters make ramps) and the slack ``s`` of the
+  bit-speed floor; RK4 with enough substeps for the stiffest eigenvalue.
+* the first ``d`` intervals (``d`` = computation delay in controller samples, 1 by default) are fixed:
+  the commands already sent act there (the controller mirrors the rig's rate limiters to know them).
+  The command sent now is the reference and flow at the end of interval ``d``.
+* constraints: motor-torque demand of the speed loop within the limit (from the first node the plan
+  can still change, ``d + 1``); reference within the driller's window (relaxed to what the rate limit
+  can reach, e.g. at start-up from rest) and its rate limit; flow within the pump's range (and an
+  optional hole-cleaning floor), its rate limit, and the standpipe pressure under the pump's rating;
+  bit speed above a floor, soft, with an exact (L1) penalty on the slack.
+* cost, per second of the horizon: bit-speed (and top-drive speed) tracking of the driller's target, a
+  stick-slip term ``(w_bit - w_td)^2``, the pump's hydraulic power ``q p(q)`` (plus a small linear flow
+  term), input moves ``r'^2``, ``q'^2``, the floor's slack, and a terminal tracking term.
+
+Solvers: ``ipopt`` (the reference, converged, warm-started primal-dual), ``rti`` (real-time iterations:
+one SQP step of CasADi's ``sqpmethod`` per sample with a structure-exploiting QP: ``hpipm`` (default),
+``qrqp`` or ``osqp``, Gauss-Newton Hessian), ``sqp`` (the same SQP run to convergence), ``fatrop``
+(structure detection ``auto``).  Each step reports its solver status and time; a failure, a time-out
+(default budget one controller sample), an inconsistent or missing estimate or a non-finite result falls
+back to the SoftSpeed-like PI for that step (:class:`SoftSpeedFallback`), counted and logged.
+"""
+
+from __future__ import annotations
+
+import collections
+import logging
+import math
+import time
+from dataclasses import dataclass
+from typing import Any
+
+import casadi as ca
+import numpy as np
+
+from toolbox.rig import DiscretePI, rate_limit
+
+from .base import Command, ControlContext, Controller, Estimate, Measurement
+from .prediction import (REQUIRED_ESTIMATES, PredictionModel, PressureTable, TableGrid, build_prediction_model)
+from .speed_control import softspeed_tuning
+
+__all__ = ["NMPCSettings", "NMPCController", "SoftSpeedFallback", "StepRecord", "nmpc_controller",
+           "nmpc_speed_controller", "SOLVERS", "QP_SOLVERS", "RPM"]
+
+logger = logging.getLogger(__name__)
+
+#: One revolution per minute in rad/s.
+RPM = 2.0 * math.pi / 60.0
+
+SOLVERS = ("ipopt", "rti", "sqp", "fatrop")
+
+#: A commanded flow within this distance of the pump's bounds [m^3/s] (0.1 L/s, below a pump's resolution) is put
+#: on the bound: an interior point (IPOPT, fatrop) ends 0.01-0.08 L/s inside its bounds.
+FLOW_SNAP = 1e-4
+QP_SOLVERS = ("qrqp", "osqp", "hpipm")
+
+
+@dataclass(frozen=True)
+class NMPCSettings:
+    """Every tuning knob of the NMPC, with its unit and its default's reason.
+
+    Cost (per second of the horizon; the sum over the nodes is multiplied by the sample time ``Ts``)::
+
+        J = sum_k Ts [ tracking_weight (w_bit - w_target)^2 + stick_slip_weight (w_bit - w_td)^2
+                       + top_drive_tracking_weight (w_td - w_target)^2
+                       + power_weight q p(q) + flow_weight q + reference_rate_weight r'^2 + flow_rate_weight q'^2
+                       + floor_penalty s ]
+            + terminal_weight [(w_bit - w_target)^2 + (w_td - w_target)^2]  at the last node
+
+    Attributes
+    ----------
+    horizon : float
+        Prediction horizon [s].  4 s: half the stick-slip period (8.2 s); 2 s failed, 3-4 s worked
+        (shared/notes/speed-and-casadi.md).  Must be >= 4 s (issue 8).
+    solver : {"ipopt", "rti", "sqp", "fatrop"}
+        ``ipopt``: the reference.  ``rti``: one SQP iteration per sample (real-time iteration).
+        ``sqp``: SQP to convergence.  ``fatrop``: the structure-exploiting interior point.
+    qpsol : {"hpipm", "qrqp", "osqp"}
+        QP solver of ``rti`` and ``sqp``.  ``hpipm`` (default): structure-exploiting interior point,
+        3-5 ms per RTI step and never above 70 ms on the grid.  ``qrqp`` (active set) is as fast on easy
+        steps but took 130-260 ms per QP after a slip at 300 kN (time-outs); ``osqp`` (ADMM) needs
+        ~1000 iterations for the 1e-6 accuracy the gaps need (8 ms median, time-outs at start-up).
+    hessian : {"gauss-newton", "exact"}
+        Lagrangian Hessian: ``gauss-newton`` (default; the least-squares cost's ``2 J_R' J_R`` plus the exact
+        Hessian of the pump's power -- constant in the states, so nearly free, and positive semi-definite as
+        the QP solvers need) or ``exact`` (the dynamics' curvature included: 4 ms per evaluation, for
+        ``ipopt``/``fatrop`` only).  CasADi's fatrop interface takes no Hessian function: fatrop always
+        uses the exact Hessian.
+    max_iter : int
+        Iteration limit of ``ipopt``, ``sqp`` and ``fatrop`` (default 100), and of the first ``rti`` solve.
+    tolerance : float
+        Convergence tolerance of ``ipopt``/``fatrop``/``sqp`` (default 1e-6, on the scaled NLP).
+    time_budget : float or None
+        Wall-time budget of one solve [s]; ``None``: one controller sample.  A slower solve is a time-out
+        and falls back (its command would arrive too late on a rig).
+    substeps : int or None
+        RK4 substeps per shooting interval; ``None``: enough for ``h |lambda_max| <= 2.5`` at
+        ``stiffness_rock_factor`` (the bit-rock law near zero speed is the stiff part).
+    stiffness_rock_factor : float
+        Rock factor [-] at which the substeps are sized (default 1.5: 50 % above nominal).
+    hold_excess : bool
+        Hold the oscillator's tabulated excess torque over each shooting interval (default ``True``; the plain
+        law stays exact in every RK4 stage): 30x cheaper derivatives, and 0.06 rad/s at most on a 4 s bit-speed
+        prediction from 0.5 rad/s with the 100x tool (1e-5 rad/s at 12.57 rad/s).  ``False``: the
+        tabulated model at every stage.
+    string_elements : int
+        N of the prediction model's string (default 1, the paper's pendulum).
+    speed_window : (float, float)
+        The driller's window of the speed reference [rad/s] (default 30-200 rpm).
+    bit_speed_floor : float
+        Soft lower bound of the bit speed [rad/s] (default 1 rad/s, ten times the stick threshold).
+    min_flow : float or None
+        Smallest admissible flow [m^3/s] (hole cleaning); ``None``: the pump's ``min_flow``.
+    tracking_weight : float
+        [1/((rad/s)^2 s)], default 1: the driller's target.
+    stick_slip_weight : float
+        [1/((rad/s)^2 s)], default 0.5: the string's torsional motion ``w_bit - w_td``.  Half the
+        tracking weight: while the bit is stuck the term is smallest with the top drive slow, so a
+        larger weight parks the top drive at the window's low end and winds the string slowly (2
+        kept stick-slip at 250 kN @ 60 rpm and 300 kN @ 100 rpm where 0.5 did not).
+    top_drive_tracking_weight : float
+        [1/((rad/s)^2 s)], default 1: the top drive towards the target too.  Without it the plan parks
+        the top drive at the window's low end while the bit is stuck at start-up (the stick-slip term
+        prefers it there and the break-out lies beyond the horizon): the string winds slowly and the
+        severe case settles after 23 s instead of 17 s.
+    power_weight : float
+        [1/(W s)], default 1e-6: 540 kW (30 L/s at 18 MPa) costs as much as a 0.73 rad/s speed error.
+    flow_weight : float
+        [1/((m^3/s) s)], default 1: a linear cost of the flow (1 L/s costs 1e-3 per second, against the
+        power's 0.54 per second at 30 L/s).  The hydraulic power ``q p(q) ~ k q^3`` is flat near zero flow,
+        where the solvers left the flow wandering at 0.5-0.9 L/s; this term makes the cheapest admissible
+        flow a definite optimum.
+    reference_rate_weight : float
+        [1/((rad/s^2)^2 s)], default 0.05: a 2 rad/s^2 ramp costs as much as a 0.45 rad/s error.
+    flow_rate_weight : float
+        [1/((m^3/s^2)^2 s)], default 1: 1 L/s per s costs 1e-6 per second, far below the pump power's
+        0.04 per second and L/s at 25 L/s, so the pump's rate limit, not this weight, sets how fast the
+        flow moves to its cheapest value.
+    floor_penalty : float
+        Exact-penalty weight of the floor's slack [1/(rad/s s)], default 100 (above the floor's multiplier:
+        the tracking gradient ``2 tracking_weight |w - w_target|`` stays below it up to 50 rad/s).
+    terminal_weight : float
+        [1/(rad/s)^2], default 10: tracking of the bit and top-drive speeds at the horizon's end, as
+        much as 10 s of tracking beyond it.  The 4 s horizon ends mid-cycle (the period is ~8 s); with
+        1 the plan let 250 kN @ 80 rpm and 300 kN @ 100 rpm fall into stick-slip, with 10 not.
+    """
+
+    horizon: float = 4.0
+    solver: str = "ipopt"
+    qpsol: str = "hpipm"
+    hessian: str = "gauss-newton"
+    max_iter: int = 100
+    tolerance: float = 1e-6
+    time_budget: float | None = None
+    substeps: int | None = None
+    stiffness_rock_factor: float = 1.5
+    hold_excess: bool = True
+    string_elements: int = 1
+    speed_window: tuple[float, float] = (30.0 * RPM, 200.0 * RPM)
+    bit_speed_floor: float = 1.0
+    min_flow: float | None = None
+    tracking_weight: float = 1.0
+    stick_slip_weight: float = 0.5
+    top_drive_tracking_weight: float = 1.0
+    power_weight: float = 1e-6
+    flow_weight: float = 1.0
+    reference_rate_weight: float = 0.05
+    flow_rate_weight: float = 1.0
+    floor_penalty: float = 100.0
+    terminal_weight: float = 10.0
+
+    def __post_init__(self) -> None:
+        if self.solver not in SOLVERS:
+            raise ValueError(f"solver = {self.solver!r}: must be one of {', '.join(SOLVERS)}")
+        if self.hessian not in ("gauss-newton", "exact"):
+            raise ValueError(f"hessian = {self.hessian!r}: must be 'gauss-newton' or 'exact'")
+        if self.hessian == "exact" and self.solver in ("rti", "sqp"):
+            raise ValueError("the QP-based solvers need a positive semi-definite Hessian: hessian = 'gauss-newton'")
+        if self.qpsol not in QP_SOLVERS:
+            raise ValueError(f"qpsol = {self.qpsol!r}: must be one of {', '.join(QP_SOLVERS)}")
+        if not (math.isfinite(self.horizon) and self.horizon >= 4.0 - 1e-9):
+            raise ValueError(f"horizon = {self.horizon!r} s: must be >= 4 s (a 2 s horizon does not remove "
+                             "stick-slip with its ~8 s period)")
+        lo, hi = self.speed_window
+        if not (math.isfinite(lo) and math.isfinite(hi) and 0 <= lo < hi):
+            raise ValueError(f"speed_window = {self.speed_window!r} rad/s: need 0 <= low < high")
+        for name in ("tracking_weight", "stick_slip_weight", "top_drive_tracking_weight", "power_weight", "flow_weight",
+                     "reference_rate_weight",
+                     "flow_rate_weight", "floor_penalty", "terminal_weight", "bit_speed_floor"):
+            v = getattr(self, name)
+            if not (math.isfinite(v) and v >= 0):
+                raise ValueError(f"{name} = {v!r}: must be finite and >= 0")
+        if not (isinstance(self.max_iter, int) and self.max_iter >= 1):
+            raise ValueError(f"max_iter = {self.max_iter!r}: must be an integer >= 1")
+        if self.substeps is not None and not (isinstance(self.substeps, int) and self.substeps >= 1):
+            raise ValueError(f"substeps = {self.substeps!r}: must be None or an integer >= 1")
+        if self.time_budget is not None and not (math.isfinite(self.time_budget) and self.time_budget > 0):
+            raise ValueError(f"time_budget = {self.time_budget!r} s: must be None or finite and > 0")
+        if self.min_flow is not None and not (math.isfinite(self.min_flow) and self.min_flow >= 0):
+            raise ValueError(f"min_flow = {self.min_flow!r} m^3/s: must be None or finite and >= 0")
+        if not (math.isfinite(self.stiffness_rock_factor) and self.stiffness_rock_factor > 0):
+            raise ValueError(f"stiffness_rock_factor = {self.stiffness_rock_factor!r}: must be finite and > 0")
+
+
+@dataclass(frozen=True)
+class StepRecord:
+    """One controller step.
+
+    Attributes
+    ----------
+    t : float
+        Time [s].
+    status : str
+        ``"ok"`` or ``"fallback"``.
+    solver_status : str
+        The solver's return status (or why it did not run).
+    solve_time : float
+        Wall time of the solve [s] (NaN when it did not run).
+    iterations : int
+        Solver iterations (-1 when it did not run).
+    reason : str
+        Why the step fell back (empty when ok).
+    """
+
+    t: float
+    status: str
+    solver_status: str
+    solve_time: float
+    iterations: int
+    reason: str = ""
+
+
+# ------------------------------------------------------------------------------------------------
+# Fallback
+# ------------------------------------------------------------------------------------------------
+class SoftSpeedFallback:
+    """The SoftSpeed-like PI of :func:`controllers.speed_control.softspeed_tuning`, realised through the speed reference.
+
+    The baseline (``controllers.baselines.softspeed_controller``) commands the motor torque; the NMPC drives
+    the speed reference into the drive's stiff loop.  The fallback therefore runs the same PI on a *virtual*
+    top drive: the PI's torque ``T = kp (w_set - w) + I`` and the measured string torque ``T_s`` accelerate
+    the top drive's inertia, and the reference is where that top drive will be when the command takes
+    effect: ``r = w + (1 + d) Ts (T - T_s) / J_td``.  The stiff loop (bandwidth ~34 rad/s) follows it, so the
+    top drive behaves as under the soft PI.  Bumpless: while the NMPC runs, the PI's integral tracks the
+    drive's torque (``I = T_motor - kp e``), so a fallback starts from the torque in force.
+
+    Parameters
+    ----------
+    context : ControlContext
+    delay_steps : int
+        Controller samples from a step to its command taking effect.
+    window : (float, float)
+        The driller's window [rad/s] (the reference is clipped to it once the top drive is inside).
+    """
+
+    def __init__(self, context: ControlContext, delay_steps: int, window: tuple[float, float]):
+        params = context.params
+        self.tuning = _softspeed(params)
+        self.sample_time = context.sample_time
+        self.delay_steps = int(delay_steps)
+        self.inertia = params["top_drive_inertia"]
+        self.window = window
+        self.max_reference = context.rig.drive.max_speed_reference
+        self.pi = DiscretePI(self.tuning.kp, self.tuning.ki, params["motor_torque_limit"], context.sample_time, 0.1)
+
+    def track(self, setpoint: float, measurement: Measurement) -> None:
+        """Keep the PI's integral on the torque in force (bumpless transfer)."""
+        self.pi.integral = measurement.motor_torque - self.tuning.kp * (setpoint - measurement.top_drive_speed)
+
+    def command(self, setpoint: float, measurement: Measurement) -> float:
+        """The speed reference [rad/s] of one fallback step."""
+        torque, _ = self.pi.step(setpoint - measurement.top_drive_speed)
+        w = measurement.top_drive_speed
+        ref = w + (1 + self.delay_steps) * self.sample_time * (torque - measurement.surface_torque) / self.inertia
+        lo, hi = self.window
+        if w >= lo:
+            ref = max(ref, lo)
+        return float(min(max(ref, 0.0), hi, self.max_reference))
+
+
+_SOFTSPEED_CACHE: dict = {}
+
+
+def _softspeed(params):
+    key = tuple(sorted(params.as_dict().items()))
+    if key not in _SOFTSPEED_CACHE:
+        _SOFTSPEED_CACHE[key] = softspeed_tuning(params)
+    return _SOFTSPEED_CACHE[key]
+
+
+# ------------------------------------------------------------------------------------------------
+# The NLP
+# ------------------------------------------------------------------------------------------------
+class _OCP:
+    """The multiple-shooting NLP, laid out stage by stage ``[z_0, v_0, z_1, v_1, ..., z_N]`` (fatrop's order).
+
+    Parameters of the NLP: ``[z_init, model parameters, bit-speed targets (N + 1)]``.
+    """
+
+    NV = 3  # r', q', slack
+
+    def __init__(self, pm: PredictionModel, pressure: PressureTable, N: int, Ts: float, substeps: int,
+                 s: NMPCSettings, torque_limit: float, pressure_rating: float, floor: float):
+        # fatrop takes the initial state as a constraint of stage 0; the others fix z_0 by its bounds
+        self.init_constraint = s.solver == "fatrop"
+        self.pm, self.N, self.Ts = pm, N, Ts
+        nz, nv, npar = pm.nz, self.NV, pm.model.p.numel()
+        self.nz, self.npar = nz, npar
+        F = pm.shooting_function(Ts, substeps, hold_excess=s.hold_excess)
+        sig = pm.signals()
+        z_init = ca.SX.sym("z_init", nz)
+        p_model = ca.SX.sym("p_model", npar)
+        target = ca.SX.sym("target", N + 1)
+        # Scaled decision variables (z = Dz zs, v = Dv vs): the states span rad, rad/s, N m and m^3/s, and the
+        # QP solvers (qrqp above all) need them of order one; constraints are scaled the same way.
+        self.zscale = pm.state_scales()
+        self.vscale = np.array([1.0, 1e-3, 1.0])
+        Zs = [ca.SX.sym(f"z{k}", nz) for k in range(N + 1)]
+        Vs = [ca.SX.sym(f"v{k}", nv) for k in range(N)]
+        Z = [self.zscale * zs for zs in Zs]
+        V = [self.vscale * vs for vs in Vs]
+        iq = pm.index("flow")
+        w, g, lbg, ubg, eq = [], [], [], [], []
+        residuals, other = [], 0
+        self.g_gap, self.g_path = [], []
+        sizes = [0]
+
+        def add(expr, lo, hi, is_eq):
+            start = sizes[0]
+            n = int(expr.numel())
+            sizes[0] += n
+            g.append(expr)
+            lbg.append(np.broadcast_to(lo, (n,)).astype(float))
+            ubg.append(np.broadcast_to(hi, (n,)).astype(float))
+            eq.extend([is_eq] * n)
+            return np.arange(start, start + n)
+
+        tl, pr = torque_limit, pressure_rating
+        self.g_init = add((Z[0] - z_init) / self.zscale, 0.0, 0.0, True) if self.init_constraint else np.arange(0)
+        for k in range(N):
+            w += [Zs[k], Vs[k]]
+            self.g_gap.append(add((Z[k + 1] - F(Z[k], V[k][:2], p_model)) / self.zscale, 0.0, 0.0, True))
+            if k >= 1:
+                y = sig(Z[k], p_model)
+                bit, td, demand = y[0], y[1], y[2]
+                self.g_path.append(add(ca.vertcat(demand / tl, bit + V[k][2], pressure.pressure_expr(Z[k][iq]) / pr),
+                                       [-1.0, floor, -np.inf], [1.0, np.inf, 1.0], False))
+                residuals += [math.sqrt(Ts * s.tracking_weight) * (bit - target[k]),
+                              math.sqrt(Ts * s.stick_slip_weight) * (bit - td),
+                              math.sqrt(Ts * s.top_drive_tracking_weight) * (td - target[k])]
+                other += Ts * (s.power_weight * pressure.power_expr(Z[k][iq]) + s.flow_weight * Z[k][iq]
+                               + s.floor_penalty * V[k][2])
+            else:
+                self.g_path.append(np.arange(0))
+            residuals += [math.sqrt(Ts * s.reference_rate_weight) * V[k][0],
+                          math.sqrt(Ts * s.flow_rate_weight) * V[k][1]]
+        w.append(Zs[N])
+        y = sig(Z[N], p_model)
+        self.g_terminal = add(ca.vertcat(y[2] / tl, pressure.pressure_expr(Z[N][iq]) / pr), [-1.0, -np.inf],
+                              [1.0, 1.0], False)
+        residuals += [math.sqrt(Ts * s.tracking_weight + s.terminal_weight) * (y[0] - target[N]),
+                      math.sqrt(Ts * s.stick_slip_weight) * (y[0] - y[1]),
+                      math.sqrt(Ts * s.top_drive_tracking_weight + s.terminal_weight) * (y[1] - target[N])]
+        other += Ts * (s.power_weight * pressure.power_expr(Z[N][iq]) + s.flow_weight * Z[N][iq])
+        R = ca.vertcat(*residuals)
+        x = ca.vertcat(*w)
+        self.x = x
+        self.p = ca.vertcat(z_init, p_model, target)
+        self.f = ca.sumsqr(R) + other
+        self.g = ca.vertcat(*g)
+        self.lbg, self.ubg = np.concatenate(lbg), np.concatenate(ubg)
+        self.equality = eq
+        self.nx = int(x.numel())
+        stride = nz + nv
+        self.iz = np.array([k * stride + np.arange(nz) for k in range(N + 1)])      # (N+1, nz)
+        self.iv = np.array([k * stride + nz + np.arange(nv) for k in range(N)])     # (N, nv)
+        self.xscale = np.empty(self.nx)
+        self.xscale[self.iz] = self.zscale
+        self.xscale[self.iv] = self.vscale
+        self.R, self.other = R, other
+
+    def gauss_newton_hessian(self, upper: bool) -> ca.Function:
+        """``(x, p, lam_f, lam_g) -> lam_f (2 J_R' J_R + hess(other))``: the Gauss-Newton Lagrangian Hessian.
+
+        ``other`` (the pump's power, convex for q >= 0, and the linear slack penalty) keeps its exact Hessian;
+        the constraints' curvature is dropped.  ``upper``: the upper triangle (IPOPT), else the full
+        symmetric matrix (``sqpmethod``).
+        """
+        lam_f = ca.SX.sym("lam_f")
+        lam_g = ca.SX.sym("lam_g", self.g.numel())
+        JR = ca.jacobian(self.R, self.x)
+        H = lam_f * (2 * ca.mtimes(JR.T, JR) + ca.hessian(self.other, self.x)[0])
+        return ca.Function("nlp_hess_l", [self.x, self.p, lam_f, lam_g], [ca.triu(H) if upper else H],
+                           ["x", "p", "lam_f", "lam_g"], ["hess_gamma_x_x"])
+
+    def solver(self, s: NMPCSettings, budget: float) -> ca.Function:
+        nlp = {"x": self.x, "p": self.p, "f": self.f, "g": self.g}
+        common = {"print_time": False, "error_on_fail": False}
+        if s.hessian == "gauss-newton" and s.solver != "fatrop":      # fatrop takes no hess_lag: exact
+            common["hess_lag"] = self.gauss_newton_hessian(upper=s.solver == "ipopt")
+        if s.solver == "ipopt":
+            ipopt = {"print_level": 0, "sb": "yes", "max_iter": s.max_iter, "tol": s.tolerance,
+                     "acceptable_tol": 1e-4, "warm_start_init_point": "yes",
+                     "warm_start_bound_push": 1e-6, "warm_start_mult_bound_push": 1e-6,
+                     "mu_init": 1e-3, "max_wall_time": float(budget), "linear_solver": "mumps"}
+            opts = dict(common, ipopt=ipopt)
+            return ca.nlpsol("nmpc_ipopt", "ipopt", nlp, opts)
+        if s.solver == "fatrop":
+            opts = dict(common, structure_detection="auto", equality=self.equality, expand=True,
+                        fatrop={"print_level": 0, "max_iter": s.max_iter, "tol": s.tolerance, "mu_init": 1e-3,
+                                "warm_start_init_point": True})
+            return ca.nlpsol("nmpc_fatrop", "fatrop", nlp, opts)
+        qp_opts: dict[str, Any] = {"error_on_fail": False}
+        if s.qpsol == "qrqp":
+            qp_opts.update(print_iter=False, print_header=False, print_info=False)
+        elif s.qpsol == "osqp":
+            qp_opts.update(osqp={"verbose": False, "eps_abs": 1e-6, "eps_rel": 1e-6, "max_iter": 20000,
+                                 "polish": True}, warm_start_primal=True, warm_start_dual=True)
+        elif s.qpsol == "hpipm":
+            N, nz, nv = self.N, self.nz, self.NV
+            ng = [0] + [3] * (N - 1) + [2]
+            # CasADi's HPIPM interface boxes every variable and stands in `inf` (default 1e8) for infinite
+            # bounds; with bounds that wide HPIPM's interior point stalls at its iteration limit (status 1,
+            # which sqpmethod does not see) and the RTI iterate stops closing its gaps.  The variables are
+            # scaled to order one, so 1e4 is unbounded in practice.
+            qp_opts.update(N=N, nx=[nz] * (N + 1), nu=[nv] * N + [0], ng=ng, inf=1e4, hpipm=dict(HPIPM_OPTIONS))
+        opts = dict(common, qpsol=s.qpsol, qpsol_options=qp_opts,
+                    max_iter=1 if s.solver == "rti" else s.max_iter, max_iter_ls=0 if s.solver == "rti" else 3,
+                    tol_pr=s.tolerance, tol_du=s.tolerance, print_header=False, print_iteration=False,
+                    print_status=False)
+        return ca.nlpsol(f"nmpc_{s.solver}", "sqpmethod", nlp, opts)
+
+
+# ------------------------------------------------------------------------------------------------
+# The controller
+# ------------------------------------------------------------------------------------------------
+class NMPCController(Controller):
+    """Nonlinear MPC of the speed reference (and the flow) for stick-slip suppression.
+
+    Parameters
+    ----------
+    settings : NMPCSettings, optional
+    drive_flow : bool
+        ``True`` (``nmpc``): drives ``("speed_reference", "flow")``.  ``False`` (``nmpc-speed``): drives only
+        the speed reference; the flow the runner holds (the driller's set point) enters the prediction.
+    grid : TableGrid, optional
+        Where the averaged law is tabulated.
+    name : str, optional
+
+    Attributes
+    ----------
+    log : list of StepRecord
+        One record per step.
+    fallbacks : int
+        Steps that fell back to the SoftSpeed-like PI; ``fallback_reasons`` counts them by reason.
+    plan : dict
+        The last solution: ``time`` (N + 1), ``bit_speed``, ``top_drive_speed``, ``speed_reference``,
+        ``flow``, ``motor_torque_demand`` (N + 1) [SI].
+    """
+
+    def __init__(self, settings: NMPCSettings | None = None, drive_flow: bool = True, grid: TableGrid | None = None,
+                 name: str | None = None):
+        self.settings = settings or NMPCSettings()
+        self.drive_flow = bool(drive_flow)
+        self.drives = ("speed_reference", "flow") if self.drive_flow else ("speed_reference",)
+        base = "nmpc" if self.drive_flow else "nmpc-speed"
+        self.name = name or (base if self.settings.solver == "ipopt" else f"{base} ({self.settings.solver})")
+        self.grid = grid
+        self._ctx: ControlContext | None = None
+        self.log: list[StepRecord] = []
+        self.fallbacks = 0
+        self.fallback_reasons: collections.Counter = collections.Counter()
+        self.plan: dict = {}
+
+    # -- set-up ---------------------------------------------------------------------------------------
+    def reset(self, context: ControlContext) -> None:
+        s = self.settings
+        Ts = context.sample_time
+        if not (0.05 - 1e-9 <= Ts <= 0.1 + 1e-9):
+            raise ValueError(f"{self.name}: controller sample time {Ts:g} s; the NMPC's shooting interval is the "
+                             "controller sample and must lie in 0.05-0.1 s (run with controller_every = 5 to 10 at "
+                             "the 100 Hz drive)")
+        delay = context.computation_delay / Ts
+        if abs(delay - round(delay)) > 1e-6:
+            raise ValueError(f"{self.name}: computation delay {context.computation_delay:g} s is not a whole number "
+                             f"of controller samples ({Ts:g} s)")
+        self.delay_steps = d = int(round(delay))
+        self.N = N = int(math.ceil(s.horizon / Ts - 1e-9))
+        if N <= d + 1:
+            raise ValueError(f"{self.name}: the horizon ({N} intervals) must exceed the delay ({d}) + 1")
+        self._ctx, self.Ts = context, Ts
+        self.budget = Ts if s.time_budget is None else s.time_budget
+        pump = context.rig.pump
+        self.q_min = pump.min_flow if s.min_flow is None else max(s.min_flow, pump.min_flow)
+        self.q_max = context.rated_flow
+        if self.q_min > self.q_max:
+            raise ValueError(f"{self.name}: the smallest admissible flow {self.q_min * 1e3:g} L/s exceeds the rated "
+                             f"flow {self.q_max * 1e3:g} L/s")
+        self.pm = build_prediction_model(context.params, context.config.bit_rock, context.tool,
+                                         max_flow=max(context.rated_flow, 1e-3), string_elements=s.string_elements,
+                                         grid=self.grid)
+        self.substeps = s.substeps or self.pm.stable_substeps(Ts, rock_factor=s.stiffness_rock_factor,
+                                                              max_flow=self.q_max)
+        self.pressure = PressureTable(context.standpipe_pressure, pump.max_flow)
+        key = (self.pm.model.name, id(self.pm.table), tuple(self.pressure.pressures), N, Ts, self.substeps,
+               repr(s), context.params["motor_torque_limit"], pump.pressure_rating, self.budget)
+        cached = _SOLVERS.get(key)
+        if cached is None or cached[0].pm.table is not self.pm.table:
+            ocp = _OCP(self.pm, self.pressure, N, Ts, self.substeps, s, context.params["motor_torque_limit"],
+                       pump.pressure_rating, s.bit_speed_floor)
+            cached = (ocp, ocp.solver(s, self.budget))
+            _SOLVERS[key] = cached
+        self.ocp, self.solver = cached
+        self.p_model = self.pm.parameter_vector(1.0)
+        self.kp = context.params["speed_loop_gain"]
+        self.limit = context.params["motor_torque_limit"]
+        self.fallback = SoftSpeedFallback(context, d, s.speed_window)
+        # mirrors of the rig's actuators: the applied reference now, and the targets in flight (None: set point)
+        self._ref_now: float | None = None
+        self._t_last = 0.0
+        self._in_flight: collections.deque = collections.deque([None] * d)
+        self._last_flow_target: float | None = None
+        self._guess: np.ndarray | None = None
+        self._lam_x: np.ndarray | None = None
+        self._lam_g: np.ndarray | None = None
+        self._warm = False
+        self._cache: dict = {}
+        self.log, self.fallbacks, self.fallback_reasons, self.plan = [], 0, collections.Counter(), {}
+        self._warm_up()
+
+    def _warm_up(self) -> None:
+        """One untimed solve from steady drilling at the set point: the solver's first-call set-up costs 0.1-0.3 s."""
+        ctx = self._ctx
+        w = ctx.speed_setpoint(0.0)
+        q = min(max(ctx.flow_setpoint(0.0), self.q_min), self.q_max)
+        z0 = np.r_[self.pm.equilibrium_guess(w, flow=q), w, q]
+        fixed = [np.zeros(2)] * self.delay_steps
+        try:
+            self._solve(z0, fixed, np.full(self.N + 1, w), 0.0, record_plan=False)
+        except Exception as err:  # the warm-up only prepares memory; a failure here is not fatal
+            logger.warning("%s: warm-up solve failed: %s", self.name, err)
+        self._guess = self._lam_x = self._lam_g = None
+        self._warm = False
+
+    # -- the step ---------------------------------------------------------------------------------------
+    def step(self, t: float, measurement: Measurement, estimate: Estimate | None = None) -> Command:
+        ctx, Ts, d = self._ctx, self.Ts, self.delay_steps
+        if ctx is None:
+            raise RuntimeError(f"{self.name}: step() before reset()")
+        self._advance_mirror(t, measurement)
+        setpoint = ctx.speed_setpoint(t)
+        # the targets in flight act over the first d intervals: the fixed part of the plan
+        r, q = self._ref_now, measurement.flow
+        fixed = []
+        for j, target in enumerate(self._in_flight):
+            tr, tq = self._target(target, t + j * Ts)
+            r1, q1 = self._propagate(r, q, tr, tq)
+            fixed.append(np.array([(r1 - r) / Ts, (q1 - q) / Ts]))
+            r, q = r1, q1
+        reason, status_text, solve_time, iterations = "", "not run", math.nan, -1
+        cmd_ref = cmd_flow = None
+        z0 = None
+        if estimate is None:
+            reason = "no estimate"
+        elif not estimate.consistent:
+            reason = "inconsistent estimate"
+        else:
+            missing = [n for n in REQUIRED_ESTIMATES if n not in estimate.names]
+            if missing:
+                raise KeyError(f"{self.name}: the estimate lacks {', '.join(missing)} (it has {', '.join(estimate.names)})")
+            integral = min(max(measurement.motor_torque, -self.limit), self.limit) - self.kp * (
+                self._ref_now - estimate["top_drive_speed"])
+            x0 = self.pm.state_from_estimate(estimate, integral)
+            rock = estimate["rock_factor"]
+            z0 = np.r_[x0, self._ref_now, measurement.flow]
+            if not (np.all(np.isfinite(z0)) and math.isfinite(rock) and rock > 0):
+                reason = "non-finite estimate"
+        if not reason:
+            targets = np.array([ctx.speed_setpoint(t + k * Ts) for k in range(self.N + 1)])
+            try:
+                ok, status_text, solve_time, iterations, sol = self._solve(z0, fixed, targets, t, rock_factor=rock)
+                if not ok:
+                    reason = (f"time-out: {status_text}" if status_text == "Maximum_WallTime_Exceeded"
+                              else f"solver: {status_text}")
+                elif solve_time > self.budget:
+                    reason = f"time-out: {solve_time * 1e3:.1f} ms > {self.budget * 1e3:.0f} ms"
+                else:
+                    zc = sol[self.ocp.iz[d + 1]]
+                    cmd_ref, cmd_flow = float(zc[self.pm.index("speed_reference")]), float(zc[self.pm.index("flow")])
+                    if not (math.isfinite(cmd_ref) and math.isfinite(cmd_flow)):
+                        reason = "non-finite result"
+                    else:
+                        for bound in (self.q_min, self.q_max):
+                            if abs(cmd_flow - bound) < FLOW_SNAP:
+                                cmd_flow = bound
+            except Exception as err:  # a failed solve never stops the run: fall back for this step
+                reason = f"exception: {type(err).__name__}: {err}"
+        if reason:
+            self.fallbacks += 1
+            self.fallback_reasons[reason.split(":")[0]] += 1
+            logger.warning("%s: t = %.2f s: fallback to the SoftSpeed-like PI (%s)", self.name, t, reason)
+            cmd_ref = self.fallback.command(setpoint, measurement)
+            cmd_flow = self._last_flow_target if self._last_flow_target is not None else min(
+                max(measurement.flow, self.q_min), self.q_max)
+            status = "fallback"
+        else:
+            self.fallback.track(setpoint, measurement)
+            status = "ok"
+        if not self.drive_flow:
+            cmd_flow = None
+        self._in_flight.append((cmd_ref, cmd_flow))
+        self._last_flow_target = cmd_flow
+        self.log.append(StepRecord(t, status, status_text, solve_time, iterations, reason))
+        return Command(speed_reference=cmd_ref, flow=cmd_flow, status=status,
+                       solve_time=None if math.isnan(solve_time) else solve_time,
+                       info={"solver_status": status_text, "iterations": iterations, "reason": reason})
+
+    # -- actuator mirrors -----------------------------------------------------------------------------
+    def _target(self, target, t: float) -> tuple[float, float]:
+        """The (speed, flow) target the runner uses for a command in flight (``None``: the set points)."""
+        ctx = self._ctx
+        if target is None:
+            return ctx.speed_setpoint(t), ctx.flow_setpoint(t)
+        tr, tq = target
+        return (ctx.speed_setpoint(t) if tr is None else tr), (ctx.flow_setpoint(t) if tq is None else tq)
+
+    def _propagate(self, r: float, q: float, target_r: float, target_q: float) -> tuple[float, float]:
+        """Reference and flow one controller sample later under the rig's range and rate limits."""
+        rig, Ts = self._ctx.rig, self.Ts
+        r1 = rate_limit(r, min(max(target_r, 0.0), rig.drive.max_speed_reference), rig.drive.speed_reference_rate_limit,
+                        Ts)
+        p = rig.pump
+        q1 = min(rate_limit(q, min(max(target_q, p.min_flow), p.max_flow), p.flow_rate_limit, Ts), self._ctx.rated_flow)
+        return r1, q1
+
+    def _advance_mirror(self, t: float, measurement: Measurement) -> None:
+        if self._ref_now is None:                # first step: the drive's reference starts at the top drive's speed
+            self._ref_now = measurement.top_drive_speed
+            self._t_last = t
+            return
+        target = self._in_flight.popleft()
+        tr, tq = self._target(target, self._t_last)
+        self._ref_now, _ = self._propagate(self._ref_now, measurement.flow, tr, tq)
+        self._t_last = t
+
+    # -- solving ----------------------------------------------------------------------------------------
+    def _bounds(self, z0: np.ndarray, fixed: list) -> tuple[np.ndarray, np.ndarray]:
+        ocp, pm, s, N, Ts, d = self.ocp, self.pm, self.settings, self.N, self.Ts, self.delay_steps
+        rig = self._ctx.rig
+        lbx, ubx = np.full(ocp.nx, -np.inf), np.full(ocp.nx, np.inf)
+        if not ocp.init_constraint:
+            lbx[ocp.iz[0]] = ubx[ocp.iz[0]] = z0
+        ir, iq = pm.index("speed_reference"), pm.index("flow")
+        rate, qrate = rig.drive.speed_reference_rate_limit, rig.pump.flow_rate_limit
+        lo_w, hi_w = s.speed_window
+        hi_w = min(hi_w, rig.drive.max_speed_reference)
+        # reference and flow after the fixed intervals
+        r, q = z0[ir], z0[iq]
+        for v in fixed:
+            r, q = r + v[0] * Ts, q + v[1] * Ts
+        for k in range(1, N + 1):
+            n = max(k - d, 0)
+            lbx[ocp.iz[k, ir]] = min(lo_w, r + rate * n * Ts) - 1e-9
+            ubx[ocp.iz[k, ir]] = max(hi_w, r - rate * n * Ts) + 1e-9
+            if self.drive_flow:         # (nmpc-speed: the held flow is fixed through its rates below)
+                lbx[ocp.iz[k, iq]] = min(self.q_min, q + qrate * n * Ts) - 1e-12
+                ubx[ocp.iz[k, iq]] = max(self.q_max, q - qrate * n * Ts) + 1e-12
+        for k in range(N):
+            iv = ocp.iv[k]
+            if k < d:
+                lbx[iv[:2]] = ubx[iv[:2]] = fixed[k]
+                lbx[iv[2]] = ubx[iv[2]] = 0.0
+            else:
+                lbx[iv[0]], ubx[iv[0]] = -rate, rate
+                if self.drive_flow:
+                    lbx[iv[1]], ubx[iv[1]] = -qrate, qrate
+                else:
+                    tq = self._ctx.flow_setpoint(self._t_last + k * Ts)
+                    _, q1 = self._propagate(r, q, r, tq)
+                    lbx[iv[1]] = ubx[iv[1]] = (q1 - q) / Ts
+                    q = q1
+                lbx[iv[2]], ubx[iv[2]] = 0.0, (0.0 if k == 0 else np.inf)
+        return lbx, ubx
+
+    def _initial_guess(self, z0: np.ndarray, fixed: list, targets: np.ndarray, rock: float,
+                       lbx: np.ndarray | None = None, ubx: np.ndarray | None = None) -> np.ndarray:
+        """The previous plan's inputs shifted by one interval (cold: a ramp towards the target), and the states
+        rolled out from ``z0`` with them.
+
+        The roll-out closes every gap of the guess: a shifted multiple-shooting guess keeps the gaps of an
+        unconverged iterate (an RTI step, a time-out), and a gap that sits on a stuck bit (the law's steep,
+        stiff region) was seen to survive every later real-time iteration, holding the bit 2.7 % off target.
+        """
+        ocp, N, pm, Ts = self.ocp, self.N, self.pm, self.Ts
+        if self._guess is not None:                   # shift the previous solution by one stage
+            Vs = self._guess[ocp.iv]
+            V = np.vstack([Vs[1:], Vs[-1:]])
+            Zprev = self._guess[ocp.iz]
+            Zprev = np.vstack([Zprev[1:], Zprev[-1:]])
+        else:                                          # cold: ramp the reference towards the target
+            V, Zprev = np.zeros((N, ocp.NV)), None
+            rate = self._ctx.rig.drive.speed_reference_rate_limit
+            r = z0[pm.index("speed_reference")]
+            for k in range(N):
+                V[k, 0] = float(np.clip((targets[k + 1] - r) / Ts, -rate, rate))
+                r += V[k, 0] * Ts
+        for k, v in enumerate(fixed):
+            V[k, :2] = v
+        V[:, 2] = 0.0
+        if lbx is not None:
+            V = np.clip(V, lbx[ocp.iv], ubx[ocp.iv])
+        if "rollout" not in self._cache:
+            F = pm.shooting_function(Ts, self.substeps, hold_excess=self.settings.hold_excess)
+            self._cache["rollout"] = F.mapaccum("rollout", N)
+        Z = np.empty((N + 1, ocp.nz))
+        Z[0] = z0
+        Z[1:] = np.asarray(self._cache["rollout"](z0, V[:, :2].T, np.tile(pm.parameter_vector(rock)[:, None], N))).T
+        if not np.all(np.isfinite(Z)):
+            Z = np.where(np.isfinite(Z), Z, z0 if Zprev is None else Zprev)
+        w = np.empty(ocp.nx)
+        w[ocp.iz] = Z
+        w[ocp.iv] = V
+        return w
+
+    def _shifted_multipliers(self):
+        ocp = self.ocp
+        if self._lam_g is None:
+            return None, None
+        lam_x = self._lam_x.copy()
+        lx = lam_x[ocp.iz]
+        lam_x[ocp.iz] = np.vstack([lx[1:], lx[-1:]])
+        lv = lam_x[ocp.iv]
+        lam_x[ocp.iv] = np.vstack([lv[1:], lv[-1:]])
+        lam_g = self._lam_g.copy()
+        for k in range(self.N - 1):
+            lam_g[ocp.g_gap[k]] = self._lam_g[ocp.g_gap[k + 1]]
+            if k >= 1:
+                lam_g[ocp.g_path[k]] = self._lam_g[ocp.g_path[k + 1]]
+        return lam_x, lam_g
+
+    def _solve(self, z0, fixed, targets, t, rock_factor: float = 1.0, record_plan: bool = True):
+        ocp, s = self.ocp, self.settings
+        p_model = self.pm.parameter_vector(rock_factor)
+        p = np.r_[z0, p_model, targets]
+        lbx, ubx = self._bounds(z0, fixed)
+        x0 = np.clip(self._initial_guess(z0, fixed, targets, rock_factor, lbx, ubx), lbx, ubx)
+        D = ocp.xscale
+        args = dict(x0=x0 / D, p=p, lbx=lbx / D, ubx=ubx / D, lbg=ocp.lbg, ubg=ocp.ubg)
+        lam_x, lam_g = self._shifted_multipliers()
+        if lam_g is not None:
+            args.update(lam_x0=lam_x, lam_g0=lam_g)
+        iterations = 1 if (s.solver == "rti" and self._warm) else (s.max_iter if s.solver == "rti" else 1)
+        c0 = time.perf_counter()
+        total_iter = 0
+        for _ in range(iterations):
+            sol = self.solver(**args)
+            stats = self.solver.stats()
+            total_iter += int(stats.get("iter_count", 0))
+            if s.solver != "rti" or time.perf_counter() - c0 > self.budget:
+                break
+            args.update(x0=sol["x"], lam_x0=sol["lam_x"], lam_g0=sol["lam_g"])
+            if stats.get("return_status") == "Solve_Succeeded":
+                break
+        solve_time = time.perf_counter() - c0
+        status = str(stats.get("return_status", "unknown"))
+        x = np.asarray(sol["x"]).ravel() * D
+        finite = bool(np.all(np.isfinite(x)))
+        if s.solver in ("rti", "sqp"):
+            # one iteration (rti) ends at the iteration limit; a step below tolerance is convergence
+            ok = finite and status in ("Solve_Succeeded", "Maximum_Iterations_Exceeded",
+                                       "Search_Direction_Becomes_Too_Small")
+        else:
+            ok = finite and (bool(stats.get("success", False)) or status in ("Solved_To_Acceptable_Level",))
+        if ok:
+            self._guess = x
+            self._lam_x = np.asarray(sol["lam_x"]).ravel()
+            self._lam_g = np.asarray(sol["lam_g"]).ravel()
+            self._warm = True
+            if record_plan:
+                self._record_plan(x, p_model, t)
+        elif finite:                               # a time-out's or failure's iterate still warm-starts the next step
+            self._guess = x
+            lam_x, lam_g = np.asarray(sol["lam_x"]).ravel(), np.asarray(sol["lam_g"]).ravel()
+            keep = np.all(np.isfinite(lam_x)) and np.all(np.isfinite(lam_g))
+            self._lam_x, self._lam_g = (lam_x, lam_g) if keep else (None, None)
+        else:
+            self._guess = self._lam_x = self._lam_g = None
+        return ok, status, solve_time, total_iter, x
+
+    def _record_plan(self, x: np.ndarray, p_model: np.ndarray, t: float) -> None:
+        ocp, pm = self.ocp, self.pm
+        Z = x[ocp.iz]
+        Y = np.asarray(pm.signals().map(self.N + 1)(Z.T, p_model)).T
+        self.plan = {"time": t + self.Ts * np.arange(self.N + 1), "bit_speed": Y[:, 0], "top_drive_speed": Y[:, 1],
+                     "motor_torque_demand": Y[:, 2], "speed_reference": Z[:, pm.index("speed_reference")],
+                     "flow": Z[:, pm.index("flow")]}
+
+    # -- reporting ----------------------------------------------------------------------------------------
+    def summary(self) -> dict:
+        """Steps, fallbacks (by reason), solve times [s] (median, max) and iterations over the run."""
+        times = np.array([r.solve_time for r in self.log if math.isfinite(r.solve_time)])
+        return {"controller": self.name, "solver": self.settings.solver, "steps": len(self.log),
+                "fallbacks": self.fallbacks, "fallback_reasons": dict(self.fallback_reasons),
+                "solve_time_median": float(np.median(times)) if times.size else None,
+                "solve_time_max": float(np.max(times)) if times.size else None,
+                "iterations_median": float(np.median([r.iterations for r in self.log if r.iterations >= 0]))
+                if times.size else None,
+                "horizon_intervals": getattr(self, "N", None), "substeps": getattr(self, "substeps", None)}
+
+
+_SOLVERS: dict = {}
+#: HPIPM's own options (passed as ``qpsol_options["hpipm"]``).
+HPIPM_OPTIONS = {"iter_max": 100}
+
+
+def nmpc_controller(settings: NMPCSettings | None = None, **changes) -> NMPCController:
+    """``nmpc``: the speed reference and the flow (``changes`` override fields of the settings)."""
+    from dataclasses import replace
+    return NMPCController(replace(settings or NMPCSettings(), **changes), drive_flow=True)
+
+
+def nmpc_speed_controller(settings: NMPCSettings | None = None, **changes) -> NMPCController:
+    """``nmpc-speed``: the same controller with the flow held at the runner's set point."""
+    from dataclasses import replace
+    return NMPCController(replace(settings or NMPCSettings(), **changes), drive_flow=False)

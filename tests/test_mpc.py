@@ -1,0 +1,187 @@
+"""The NMPC on the speed reference and the flow (issue 8), in the closed loop of toolbox/closed_loop.py.
+
+Short runs on the torsional plant (the one-way plant's torsion is the same; the acceptance on the coupled
+plant is measured in docs/mpc.md), the truth state as the estimate unless said otherwise.
+"""
+
+import dataclasses
+import logging
+import math
+
+import casadi as ca
+import numpy as np
+import pytest
+
+from controllers.baselines import stiff_pi_controller
+from controllers.mpc import (RPM, NMPCController, NMPCSettings, nmpc_controller, nmpc_speed_controller)
+from toolbox.closed_loop import TRUTH, ClosedLoop, Estimate, Measurement
+from toolbox.metrics import compute_metrics
+from toolbox.model import ModelConfig
+from toolbox.parameters import seed001
+
+PARAMS = seed001()                      # the severe case: 220 kN at 12.57 rad/s
+TARGET = PARAMS["surface_speed"]
+LIMIT = PARAMS["motor_torque_limit"]
+WINDOW = (30 * RPM, 200 * RPM)
+RTI = NMPCSettings(solver="rti")
+
+
+@pytest.fixture(scope="module")
+def torsion():
+    return ClosedLoop(ModelConfig(coupling="none", top_drive="torque"), PARAMS)
+
+
+@pytest.fixture(scope="module")
+def rti_run(torsion):
+    controller = NMPCController(RTI)
+    return controller, torsion.run(controller, 60.0, estimator=TRUTH, controller_every=10)
+
+
+def test_rti_removes_the_severe_stick_slip_from_rest_within_its_limits(torsion, rti_run):
+    controller, result = rti_run
+    m = compute_metrics(result.plant, window_start=30.0)
+    assert m.ssi < 0.05
+    assert abs(m.mean_bit_speed / TARGET - 1) < 0.03
+    # the stiff PI keeps stick-slip on the same plant
+    stiff = torsion.run(stiff_pi_controller(PARAMS), 60.0, estimator=TRUTH)
+    assert compute_metrics(stiff.plant, window_start=30.0).ssi > 0.8
+    # motor torque never at its limit; the commanded reference respects the window (once inside) and the rate
+    assert not result["limit.motor_torque_limit"].any()
+    assert np.max(np.abs(result["applied.motor_torque"])) < LIMIT
+    ok = np.array([r.status == "ok" for r in controller.log])
+    cmd = result["requested.speed_reference"][::10][:len(ok)]
+    inside = np.maximum.accumulate(result["applied.speed_reference"][::10][:len(ok)] >= WINDOW[0] - 1e-6)
+    assert np.all(cmd[ok & inside] >= WINDOW[0] - 1e-6) and np.all(cmd[ok] <= WINDOW[1] + 1e-6)
+    both = ok[1:] & ok[:-1]
+    assert np.max(np.abs(np.diff(cmd))[both]) <= 2.0 * 0.1 + 1e-6
+    # the flow (no tool: only the pump's power to pay) stays at the pump's minimum
+    assert np.all(result["applied.flow"] <= 1e-12)
+
+
+def test_every_step_reports_status_and_time(rti_run):
+    controller, result = rti_run
+    steps = int(np.sum(result.controller_status >= 0))
+    assert len(controller.log) == steps
+    assert result.fallback_steps == controller.fallbacks == sum(controller.fallback_reasons.values())
+    assert controller.fallbacks <= 3                      # at most the cold first solves
+    times = np.array([r.solve_time for r in controller.log])
+    assert np.all(np.isfinite(times)) and np.median(times) < 0.1
+    summary = controller.summary()
+    assert summary["steps"] == steps and summary["solve_time_median"] == pytest.approx(np.median(times))
+    assert controller.plan["bit_speed"].shape == (controller.N + 1,)
+
+
+def test_ipopt_removes_an_established_stick_slip_cycle(torsion):
+    """From the stiff PI's limit cycle (not from rest), the IPOPT NMPC brings the bit to the target."""
+    stiff = torsion.run(stiff_pi_controller(PARAMS), 40.0, estimator=TRUTH)
+    x0 = stiff.plant.states[-1]
+    assert compute_metrics(stiff.plant, window_start=20.0).ssi > 0.8       # in the limit cycle
+    controller = NMPCController(NMPCSettings(solver="ipopt"))
+    result = torsion.run(controller, 30.0, estimator=TRUTH, controller_every=10, x0=x0)
+    m = compute_metrics(result.plant, window_start=15.0)
+    assert m.ssi < 0.05 and abs(m.mean_bit_speed / TARGET - 1) < 0.03
+    assert controller.fallbacks <= 0.05 * len(controller.log)
+    assert {r.solver_status for r in controller.log if r.status == "ok"} <= {"Solve_Succeeded",
+                                                                           "Solved_To_Acceptable_Level"}
+
+
+def test_a_failing_solver_falls_back_to_softspeed_and_the_run_goes_on(torsion, caplog):
+    """A budget no solve can meet: every step is a time-out, counted and logged, and the SoftSpeed-like PI
+    (through the speed reference) still holds the severe case out of stick-slip."""
+    controller = NMPCController(dataclasses.replace(RTI, time_budget=1e-7))
+    with caplog.at_level(logging.WARNING, logger="controllers.mpc"):
+        result = torsion.run(controller, 60.0, estimator=TRUTH, controller_every=10)
+    steps = len(controller.log)
+    assert result.status == "completed" and steps == 600
+    assert controller.fallbacks == result.fallback_steps == steps
+    assert controller.fallback_reasons == {"time-out": steps}
+    assert sum("fallback" in rec.message for rec in caplog.records) == steps
+    m = compute_metrics(result.plant, window_start=40.0)
+    assert m.ssi < 0.1 and abs(m.mean_bit_speed / TARGET - 1) < 0.03
+
+
+def test_estimates_are_read_by_name_and_bad_ones_fall_back(torsion):
+    """The EKF's four names in any order drive the controller; an inconsistent or non-finite estimate, or none,
+    falls back for that step; a missing name is a configuration error."""
+    controller = NMPCController(RTI)
+    ctx = torsion.context(controller_every=10)
+    controller.reset(ctx)
+    names = ("rock_factor", "bit_speed", "twist", "top_drive_speed")
+    w, tw = TARGET, float(PARAMS.bit_torque(TARGET)) / PARAMS["torsional_stiffness"]
+
+    def meas(t):
+        return Measurement(t=t, top_drive_speed=w, surface_torque=tw * PARAMS["torsional_stiffness"],
+                           motor_torque=tw * PARAMS["torsional_stiffness"], flow=0.0, standpipe_pressure=0.0)
+
+    def est(t, values, consistent=True):
+        return Estimate(t, names, np.array(values, float), np.eye(4), 3, consistent)
+
+    good = [1.0, w, tw, w]
+    for k in range(5):
+        cmd = controller.step(0.1 * k, meas(0.1 * k), est(0.1 * k, good))
+        assert cmd.status == "ok" and cmd.speed_reference == pytest.approx(w, abs=0.3)
+    assert controller.step(0.5, meas(0.5), est(0.5, good, consistent=False)).status == "fallback"
+    assert controller.step(0.6, meas(0.6), est(0.6, [math.nan, w, tw, w])).status == "fallback"
+    assert controller.step(0.7, meas(0.7), None).status == "fallback"
+    assert controller.step(0.8, meas(0.8), est(0.8, good)).status == "ok"
+    assert controller.fallback_reasons == {"inconsistent estimate": 1, "non-finite estimate": 1, "no estimate": 1}
+    with pytest.raises(KeyError, match="rock_factor"):
+        controller.step(0.9, meas(0.9), Estimate(0.9, names[1:], np.array(good[1:]), np.eye(3), 3))
+
+
+def test_with_the_papers_tool_the_flow_goes_to_the_cheapest_admissible_value():
+    """The paper's tool has no lever on the bit torque: nmpc lowers the driller's 25 L/s to the pump's minimum at
+    the pump's rate limit and removes stick-slip exactly as nmpc-speed does with the flow held."""
+    params = PARAMS.replace(flow_rate=0.025)
+    loop = ClosedLoop(ModelConfig(coupling="none", top_drive="torque", oscillator="averaged"), params)
+    runs = {}
+    for c in (nmpc_controller(RTI), nmpc_speed_controller(RTI)):
+        runs[c.name] = (c, loop.run(c, 40.0, estimator=TRUTH, controller_every=10))
+    c_full, full = runs["nmpc (rti)"]
+    c_speed, held = runs["nmpc-speed (rti)"]
+    assert c_full.drives == ("speed_reference", "flow") and c_speed.drives == ("speed_reference",)
+    q = full["applied.flow"]
+    t = full.time
+    rate = loop.rig.pump.flow_rate_limit
+    early = (t >= 0.1) & (t <= 24.0)
+    assert q[early] == pytest.approx(0.025 - rate * (t[early] - 0.1), abs=2e-4)    # down at the pump's rate limit
+    assert np.all(q[t >= 26.0] <= loop.rig.pump.min_flow + 1e-12)           # then at the cheapest flow, exactly
+    assert np.all(held["applied.flow"] == pytest.approx(0.025))
+    assert np.all(full["measured.standpipe_pressure"] <= loop.rig.pump.pressure_rating + 5e5)
+    ssi = [compute_metrics(r.plant, window_start=25.0).ssi for _, r in runs.values()]
+    assert abs(ssi[0] - ssi[1]) < 1e-3                                       # the flow bought nothing
+    for _, r in runs.values():
+        m = compute_metrics(r.plant, window_start=25.0)
+        assert m.ssi < 0.05 and abs(m.mean_bit_speed / TARGET - 1) < 0.03
+
+
+def test_settings_are_named_documented_and_checked(torsion):
+    doc = NMPCSettings.__doc__
+    for f in dataclasses.fields(NMPCSettings):
+        assert f"    {f.name} :" in doc, f"NMPCSettings.{f.name} is not documented"
+    with pytest.raises(ValueError, match="horizon"):
+        NMPCSettings(horizon=2.0)
+    with pytest.raises(ValueError):
+        NMPCSettings(solver="rti", hessian="exact")
+    with pytest.raises(ValueError, match="0.05-0.1 s"):
+        NMPCController(RTI).reset(torsion.context(controller_every=1))
+
+
+@pytest.mark.skipif(not ca.has_nlpsol("fatrop"), reason="fatrop not available")
+def test_fatrop_and_sqp_agree_with_ipopt_on_one_plan(torsion):
+    """One plan from steady drilling with a speed error: fatrop and a converged SQP (HPIPM) match IPOPT."""
+    ctx = torsion.context(controller_every=10)
+    w, tw = 10.0, float(PARAMS.bit_torque(10.0)) / PARAMS["torsional_stiffness"]
+    est = Estimate(0.0, ("top_drive_speed", "twist", "bit_speed", "rock_factor"), np.array([w, tw, w, 1.0]),
+                   np.eye(4), 3)
+    meas = Measurement(t=0.0, top_drive_speed=w, surface_torque=tw * PARAMS["torsional_stiffness"],
+                       motor_torque=tw * PARAMS["torsional_stiffness"], flow=0.0, standpipe_pressure=0.0)
+    plans = {}
+    for solver in ("ipopt", "fatrop", "sqp"):
+        c = NMPCController(NMPCSettings(solver=solver, time_budget=10.0))
+        c.reset(ctx)
+        cmd = c.step(0.0, meas, est)
+        assert cmd.status == "ok", (solver, cmd.info)
+        plans[solver] = c.plan["speed_reference"]
+    assert np.max(np.abs(plans["fatrop"] - plans["ipopt"])) < 0.05
+    assert np.max(np.abs(plans["sqp"] - plans["ipopt"])) < 0.05
