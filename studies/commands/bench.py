@@ -7,10 +7,11 @@ from .common import finite_float, print_json
 
 def register(sub) -> None:
     p = sub.add_parser("bench", help="benchmarks (wall times and ratios measured in one run)")
-    p.add_argument("target", choices=("simulate", "closed-loop", "sweep"),
+    p.add_argument("target", choices=("simulate", "closed-loop", "sweep", "mpc"),
                    help="what to benchmark: simulate (the open-loop plant against scipy) or closed-loop (the "
                         "runner against the open-loop plant, estimator update times) or sweep (the PI envelope on the "
-                        "process pool against a local Dask cluster)")
+                        "process pool against a local Dask cluster) or mpc (NMPC IPOPT/RTI, linear MPC, EKF, MHE and the "
+                        "same OCP in do-mpc)")
     p.add_argument("--duration", type=finite_float, default=100.0, metavar="S",
                    help="simulated time per case [s], the oscillator section's too (100)")
     p.add_argument("--scipy-horizon", type=finite_float, default=10.0, metavar="S",
@@ -26,6 +27,14 @@ def run(args) -> int:
     from studies import bench_simulate
     if args.duration <= 0 or args.scipy_horizon <= 0 or args.repeats < 1:
         raise ValueError("--duration and --scipy-horizon must be > 0, --repeats >= 1")
+    if args.target == "mpc":
+        from studies import bench_mpc
+        report = bench_mpc.run(duration=min(args.duration, 30.0))
+        if args.json:
+            print_json(report)
+        else:
+            print(bench_mpc.format_report(report))
+        return 0
     if args.target == "sweep":
         from studies import bench_sweep
         report = bench_sweep.run(duration=args.duration)

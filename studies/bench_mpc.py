@@ -1,0 +1,196 @@
+"""`stickslip bench mpc`: solve times of the NMPC (IPOPT, RTI), the linear MPC, the EKF and the MHE, and the
+same OCP in do-mpc, measured side by side in one run (a benchmark, not a test).
+
+Problem: the torsional plant (torque-driven top drive, the drive's stiff speed loop) at the paper's severe
+case, 220 kN at 12.57 rad/s from rest; the MPCs at 0.1 s with a 4 s horizon (N = 40), the truth state.
+
+* ``nmpc_ipopt_*`` / ``nmpc_rti_*``: ``nmpc-speed`` (:class:`controllers.mpc.NMPCController`) in the
+  closed loop: the controller's wall time per step (its solve, the warm start and the bookkeeping).
+* ``lmpc_median_ms``: :class:`controllers.linear_mpc.LinearMPC` (OSQP) per step.
+* ``ekf_median_us`` / ``mhe_median_ms``: one EKF update / one MHE solve beside the SoftSpeed-like PI.
+* ``do_mpc_median_ms``: do-mpc (an optional extra: ``pip install -e ".[bench]"``) on the same OCP: the
+  NMPC's own prediction model (its discrete shooting map, RK4 with the same substeps, as a do-mpc
+  ``discrete`` model), the same horizon and step, the same speed-channel cost terms and weights (bit-speed
+  tracking, the stick-slip term, top-drive tracking, the reference-rate penalty, the terminal weight),
+  the driller's window on the reference, its rate limit and the soft bit-speed floor, IPOPT.  It is timed
+  at the very states of the RTI run's closed loop, warm-started from its own previous step, so both
+  solve the same sequence of problems.  Skipped with a note when do-mpc is not installed.
+* ``speedup_vs_do_mpc``: do-mpc's median over the RTI's; ``ipopt_speedup_vs_do_mpc`` over IPOPT's.
+
+Targets (issue 8): RTI median <= 3 ms and max <= 20 ms at N >= 40; >= 3x faster than do-mpc; OSQP
+linear MPC <= 0.3 ms.
+"""
+
+from __future__ import annotations
+
+import time
+
+import numpy as np
+
+__all__ = ["run", "format_report"]
+
+
+def _ms(a) -> dict:
+    a = np.asarray(a, float) * 1e3
+    return {"median": float(np.median(a)), "p99": float(np.percentile(a, 99)), "max": float(np.max(a))}
+
+
+def _controller_times(result) -> np.ndarray:
+    t = result.controller_time
+    return t[np.isfinite(t)][1:]          # the first step builds and warms up: left out
+
+
+def run(duration: float = 30.0) -> dict:
+    from controllers.baselines import make_baseline
+    from controllers.estimation import EKF, MHE
+    from controllers.linear_mpc import LinearMPC
+    from controllers.mpc import NMPCController, NMPCSettings
+    from toolbox.closed_loop import TRUTH, ClosedLoop
+    from toolbox.model import ModelConfig
+    from toolbox.parameters import seed001
+
+    params = seed001()
+    loop = ClosedLoop(ModelConfig(coupling="none", top_drive="torque"), params)
+    report: dict = {"duration_s": duration, "horizon_s": 4.0, "mpc_step_s": 0.1, "N": 40}
+    runs = {}
+    for solver in ("ipopt", "rti"):
+        c = NMPCController(NMPCSettings(solver=solver), drive_flow=False)
+        r = loop.run(c, duration, estimator=TRUTH, controller_every=10)
+        runs[solver] = (c, r)
+        t = _ms(_controller_times(r))
+        report[f"nmpc_{solver}_median_ms"] = t["median"]
+        report[f"nmpc_{solver}_p99_ms"] = t["p99"]
+        report[f"nmpc_{solver}_max_ms"] = t["max"]
+        report[f"nmpc_{solver}_fallbacks"] = int(np.sum(r.controller_status == 1))
+    r = loop.run(LinearMPC(params), duration, controller_every=10)
+    report["lmpc_median_ms"] = _ms(_controller_times(r))["median"]
+    ekf = _Timed(EKF())
+    loop.run(make_baseline("softspeed", params), duration, estimator=ekf)
+    report["ekf_median_us"] = float(np.median(ekf.times[1:]) * 1e6)
+    mhe = MHE()
+    loop.run(make_baseline("softspeed", params), duration, estimator=mhe)
+    report["mhe_median_ms"] = float(np.median(mhe.solve_times) * 1e3) if mhe.solve_times else None
+    try:
+        import do_mpc  # noqa: F401
+    except ModuleNotFoundError:
+        report.update(do_mpc_median_ms=None, speedup_vs_do_mpc=None,
+                      do_mpc="do-mpc is not installed: pip install -e \".[bench]\" to compare")
+        return _targets(report)
+    c_rti, r_rti = runs["rti"]
+    states = _states_at_steps(c_rti, r_rti)
+    times, moves = _time_do_mpc(c_rti, params, states)
+    report["do_mpc_median_ms"] = _ms(times)["median"]
+    report["do_mpc_max_ms"] = _ms(times)["max"]
+    report["speedup_vs_do_mpc"] = report["do_mpc_median_ms"] / report["nmpc_rti_median_ms"]
+    report["ipopt_speedup_vs_do_mpc"] = report["do_mpc_median_ms"] / report["nmpc_ipopt_median_ms"]
+    report["do_mpc_version"] = do_mpc.__version__
+    return _targets(report)
+
+
+class _Timed:
+    def __init__(self, inner):
+        self.inner, self.name, self.times = inner, inner.name, []
+
+    def reset(self, context):
+        self.inner.reset(context)
+
+    def update(self, t, measurement):
+        t0 = time.perf_counter()
+        out = self.inner.update(t, measurement)
+        self.times.append(time.perf_counter() - t0)
+        return out
+
+
+def _targets(report: dict) -> dict:
+    report["targets"] = {"nmpc_rti_median_ms": 3.0, "nmpc_rti_max_ms": 20.0, "speedup_vs_do_mpc": 3.0,
+                         "lmpc_median_ms": 0.3, "ekf_median_us": 50.0, "mhe_median_ms": 5.0}
+    return report
+
+
+def _states_at_steps(controller, result) -> list[np.ndarray]:
+    """The NMPC's augmented state z = [x; r; q] at each controller step of a closed-loop run (truth)."""
+    names = controller.pm.model.state_names
+    steps = np.flatnonzero(np.isfinite(result.controller_time))[1:]
+    ref = result["applied.speed_reference"]
+    out = []
+    for k in steps:
+        x = []
+        for n in names:
+            if n == "speed_loop_integral":
+                # the drive's loop integral: motor torque minus kp times the speed error it acted on
+                kp = result.plant.parameters["speed_loop_gain"]
+                x.append(result["applied.motor_torque"][k - 1] - kp * (ref[k - 1] - result["top_drive_speed"][k]))
+            else:
+                x.append(result[n][k])
+        out.append(np.array(x + [ref[k - 1], result["applied.flow"][k - 1]], float))
+    return out
+
+
+def _time_do_mpc(controller, params, states) -> tuple[np.ndarray, list]:
+    """do-mpc on the NMPC's prediction model and cost (module notes), timed at ``states``."""
+    import do_mpc
+    s = controller.settings
+    pm = controller.pm
+    Ts, N = controller.Ts, controller.N
+    F = pm.shooting_function(Ts, controller.substeps, hold_excess=s.hold_excess)
+    p_num = controller.p_model
+    model = do_mpc.model.Model("discrete")
+    z = model.set_variable("_x", "z", shape=(pm.nz, 1))
+    v = model.set_variable("_u", "v", shape=(2, 1))
+    model.set_rhs("z", F(z, v, p_num))
+    model.setup()
+    mpc = do_mpc.controller.MPC(model)
+    mpc.settings.n_horizon = N
+    mpc.settings.t_step = Ts
+    mpc.settings.store_full_solution = False
+    mpc.settings.supress_ipopt_output()
+    i_bit, i_td = pm.model.state_index("bit_speed"), pm.model.state_index("top_drive_speed")
+    target = params["surface_speed"]
+    bit, td = model.x["z", i_bit], model.x["z", i_td]
+    lterm = (s.tracking_weight * (bit - target) ** 2 + s.stick_slip_weight * (bit - td) ** 2
+             + s.top_drive_tracking_weight * (td - target) ** 2 + s.reference_rate_weight * model.u["v", 0] ** 2)
+    mterm = s.terminal_weight * (bit - target) ** 2
+    mpc.set_objective(lterm=Ts * lterm, mterm=mterm)
+    mpc.set_rterm(v=np.zeros((2, 1)))
+    lo, hi = s.speed_window
+    mpc.bounds["lower", "_x", "z"] = np.r_[np.full(pm.nx, -np.inf), lo, -np.inf]
+    mpc.bounds["upper", "_x", "z"] = np.r_[np.full(pm.nx, np.inf), hi, np.inf]
+    rate = controller._ctx.rig.drive.speed_reference_rate_limit
+    mpc.bounds["lower", "_u", "v"] = np.array([-rate, 0.0])
+    mpc.bounds["upper", "_u", "v"] = np.array([rate, 0.0])
+    mpc.set_nl_cons("floor", s.bit_speed_floor - bit, ub=0.0, soft_constraint=True,
+                    penalty_term_cons=s.floor_penalty)
+    mpc.setup()
+    z0 = states[0].reshape(-1, 1)
+    mpc.x0 = z0
+    mpc.set_initial_guess()
+    mpc.make_step(z0)                       # warm-up (builds the solver's workspace)
+    times, moves = [], []
+    for zk in states:
+        t0 = time.perf_counter()
+        u = mpc.make_step(zk.reshape(-1, 1))
+        times.append(time.perf_counter() - t0)
+        moves.append(float(u[0, 0]))
+    return np.asarray(times), moves
+
+
+def format_report(r: dict) -> str:
+    lines = [f"stickslip bench mpc: torsional severe case, truth state, N = {r['N']} x {r['mpc_step_s']:g} s, "
+             f"{r['duration_s']:g} s closed loops (per-step wall time)"]
+    for solver in ("ipopt", "rti"):
+        lines.append(f"  NMPC {solver:<6} median {r[f'nmpc_{solver}_median_ms']:.2f} ms, p99 "
+                     f"{r[f'nmpc_{solver}_p99_ms']:.2f}, max {r[f'nmpc_{solver}_max_ms']:.2f} ms, "
+                     f"{r[f'nmpc_{solver}_fallbacks']} fallbacks"
+                     + ("   (targets: median <= 3 ms, max <= 20 ms)" if solver == "rti" else ""))
+    lines.append(f"  linear MPC (OSQP)  median {r['lmpc_median_ms']:.3f} ms   (target <= 0.3 ms)")
+    lines.append(f"  EKF update         median {r['ekf_median_us']:.1f} us   (target <= 50 us)")
+    if r.get("mhe_median_ms") is not None:
+        lines.append(f"  MHE solve          median {r['mhe_median_ms']:.2f} ms   (target <= 5 ms)")
+    if r.get("do_mpc_median_ms") is None:
+        lines.append(f"  do-mpc: {r.get('do_mpc', 'not run')}")
+    else:
+        lines.append(f"  do-mpc {r['do_mpc_version']} (same OCP, IPOPT)  median {r['do_mpc_median_ms']:.2f} ms, "
+                     f"max {r['do_mpc_max_ms']:.2f} ms")
+        lines.append(f"  speed-up of the RTI over do-mpc   {r['speedup_vs_do_mpc']:.1f}x   (target >= 3x); "
+                     f"of our IPOPT: {r['ipopt_speedup_vs_do_mpc']:.2f}x")
+    return "\n".join(lines)
