@@ -434,3 +434,28 @@ def test_contact_width_convergence(models):
     assert d_r[1] < d_r[0] / 20, d_r
     assert d_bs[1] < 5e-4, d_bs
     assert d_r[1] < 1e-5, d_r
+
+
+def test_subsystem_builders_compose_the_models():
+    """build_model is a composition of the subsystem builders on a ModelBuilder: composing the pieces by hand
+    for the estimator's reduced model (torsion, torque-driven top drive) gives the same model, exactly."""
+    import casadi as ca
+    import numpy as np
+
+    from toolbox.model import (ModelBuilder, ModelConfig, add_bit_and_tool, add_string, add_top_drive, bit_torque_expr,
+                               build_model, finish_top_drive)
+    from toolbox.parameters import seed001
+    cfg = ModelConfig(coupling="none", top_drive="torque")
+    ref = build_model(cfg)
+    b = ModelBuilder(ref.parameter_names)
+    omega, command = add_top_drive(b, cfg)
+    string = add_string(b, cfg, omega)
+    bit, _ = add_bit_and_tool(b, cfg, string.bha_speed)
+    T_bit = bit_torque_expr(b, cfg, bit, None, None)
+    b.set_rhs(string.bha_speed, (string.element_torque[-1] - T_bit) / string.node_inertia[-1])
+    finish_top_drive(b, cfg, omega, command, string.surface_torque)
+    mine = b.symbolic_model("by-hand", cfg)
+    assert mine.state_names == ref.state_names
+    x, u, pv = np.array([3.0, 1.5, 2.0]), np.array([7000.0]), ref.parameter_vector(seed001())
+    np.testing.assert_array_equal(np.asarray(mine.ode_function()(x, u, pv)), np.asarray(ref.ode_function()(x, u, pv)))
+    assert isinstance(mine.rhs, ca.SX)

@@ -37,7 +37,9 @@ import numpy as np
 
 from .parameters import PlantParameters
 
-__all__ = ["COUPLINGS", "ModelConfig", "SymbolicModel", "build_model", "softplus"]
+__all__ = ["COUPLINGS", "ModelConfig", "SymbolicModel", "build_model", "softplus", "ModelBuilder", "StringParts",
+           "add_top_drive", "add_string", "add_bit_and_tool", "add_oscillator", "bit_torque_expr", "add_lateral_bha",
+           "finish_top_drive", "model_name"]
 
 COUPLINGS = ("none", "one-way", "two-way")
 
@@ -230,9 +232,249 @@ def _index(names: tuple[str, ...], name: str, kind: str) -> int:
         raise KeyError(f"unknown {kind} '{name}' (known: {', '.join(names)})") from None
 
 
+class ModelBuilder:
+    """Holds the states, inputs, outputs and parameters while subsystem builders add to them.
+
+    Subsystems (:func:`add_top_drive`, :func:`add_string`, :func:`add_bit_and_tool`,
+    :func:`add_oscillator`, :func:`add_lateral_bha`, :func:`finish_top_drive`) declare their states
+    and inputs here in the order they are called, and set right-hand sides and outputs;
+    :meth:`symbolic_model` assembles the :class:`SymbolicModel`.  :func:`build_model` composes
+    them into today's configurations; a reduced model (an estimator's, an MPC's) can compose
+    others from the same pieces.
+    """
+
+    def __init__(self, parameter_names: tuple[str, ...]):
+        self.parameter_names = tuple(parameter_names)
+        self.p = ca.SX.sym("p", len(self.parameter_names))
+        self.P = {name: self.p[i] for i, name in enumerate(self.parameter_names)}
+        self.states: list[ca.SX] = []
+        self.state_names: list[str] = []
+        self.state_units: list[str] = []
+        self.rhs: list[ca.SX] = []
+        self.inputs: list[tuple[str, str, ca.SX]] = []
+        self.outputs: list[tuple[str, str, ca.SX]] = []
+
+    def state(self, name: str, unit: str) -> ca.SX:
+        sym = ca.SX.sym(name)
+        self.states.append(sym)
+        self.state_names.append(name)
+        self.state_units.append(unit)
+        self.rhs.append(ca.SX(0))  # set by set_rhs
+        return sym
+
+    def set_rhs(self, sym: ca.SX, expr) -> None:
+        self.rhs[self.state_names.index(sym.name())] = expr
+
+    def input(self, name: str, unit: str) -> ca.SX:
+        sym = ca.SX.sym(name)
+        self.inputs.append((name, unit, sym))
+        return sym
+
+    def symbolic_model(self, name: str, config: "ModelConfig") -> SymbolicModel:
+        out = self.outputs
+        return SymbolicModel(
+            name=name, config=config,
+            x=ca.vertcat(*self.states), u=ca.vertcat(*[i[2] for i in self.inputs]), p=self.p,
+            rhs=ca.vertcat(*self.rhs), y=ca.vertcat(*[o[2] for o in out]),
+            state_names=tuple(self.state_names), state_units=tuple(self.state_units),
+            input_names=tuple(i[0] for i in self.inputs), input_units=tuple(i[1] for i in self.inputs),
+            parameter_names=self.parameter_names,
+            output_names=tuple(o[0] for o in out), output_units=tuple(o[1] for o in out),
+        )
+
+
+@dataclass(frozen=True)
+class StringParts:
+    """What :func:`add_string` gives the other subsystems (SX expressions)."""
+
+    twists: list
+    speeds: list
+    node_inertia: list
+    element_torque: list
+    frame_damping: list
+    surface_torque: ca.SX
+    total_twist: ca.SX
+
+    @property
+    def bha_speed(self) -> ca.SX:
+        return self.speeds[-1]
+
+
+def add_top_drive(b: ModelBuilder, config: "ModelConfig") -> tuple[ca.SX, ca.SX | None]:
+    """The top drive's input (and its speed state unless it is the ideal speed source): ``(omega_td, command)``."""
+    if config.top_drive == "speed":
+        return b.input("top_drive_speed", "rad/s"), None
+    command = b.input("motor_torque" if config.top_drive == "torque" else "speed_reference",
+                      "N m" if config.top_drive == "torque" else "rad/s")
+    return b.state("top_drive_speed", "rad/s"), command
+
+
+def add_string(b: ModelBuilder, config: "ModelConfig", omega_td) -> StringParts:
+    """The drill string: N twists and N node speeds (node N is the BHA), springs, inertias and damping."""
+    P, N = b.P, config.string_elements
+    k_e = N * P["torsional_stiffness"]
+    twists, speeds = [], []
+    for j in range(1, N + 1):
+        twists.append(b.state("twist" if N == 1 else f"twist_{j}", "rad"))
+        if j == N:
+            speeds.append(b.state("bha_speed" if config.bit_dof else "bit_speed", "rad/s"))
+        else:
+            speeds.append(b.state(f"pipe_speed_{j}", "rad/s"))
+    node_speed = [omega_td] + speeds
+    if N == 1:
+        node_inertia = [P["string_inertia"]]
+        c_e = P["torsional_damping"]
+        frame_damping = [ca.SX(0)]
+    else:
+        I_p = 3.0 * (P["string_inertia"] - P["bha_inertia"])
+        node_inertia = [I_p / N] * (N - 1) + [I_p / (2 * N) + P["bha_inertia"]]
+        # Rayleigh damping C = a M + b K, the split behind c_t = 0.35 I_m + 0.06 k_t, scaled so
+        # that it follows `torsional_damping`: relative dampers b k_e across each element and
+        # dampers a J_j from each node to the top-drive frame (like c_t (phi' - Omega) for N = 1).
+        # All-relative dampers N c_t would over-damp every mode above the first.
+        a, bb = P["rayleigh_inertia"], P["rayleigh_stiffness"]
+        scale = P["torsional_damping"] / (a * P["string_inertia"] + bb * P["torsional_stiffness"])
+        c_e = scale * bb * k_e
+        frame_damping = [scale * a * node_inertia[j] * (omega_td - speeds[j]) for j in range(N)]
+    element_torque = [k_e * twists[j] + c_e * (node_speed[j] - node_speed[j + 1]) for j in range(N)]
+    for j in range(N):
+        b.set_rhs(twists[j], node_speed[j] - node_speed[j + 1])
+    # String torque at the surface: the top element plus the frame dampers' reaction (N > 1).
+    surface_torque = element_torque[0] + (sum(frame_damping[1:], frame_damping[0]) if N > 1 else 0)
+    total_twist = twists[0] if N == 1 else sum(twists[1:], twists[0])
+    return StringParts(twists, speeds, node_inertia, element_torque, frame_damping, surface_torque, total_twist)
+
+
+def add_bit_and_tool(b: ModelBuilder, config: "ModelConfig", bha_speed) -> tuple[ca.SX, ca.SX | None]:
+    """The bit below the tool (with ``bit_dof``): ``(bit_speed, tool_torque)``; else the BHA is the bit."""
+    if not config.bit_dof:
+        return bha_speed, None
+    P = b.P
+    tool_twist = b.state("tool_twist", "rad")
+    bit_speed = b.state("bit_speed", "rad/s")
+    tool_torque = P["tool_stiffness"] * tool_twist + P["tool_damping"] * (bha_speed - bit_speed)
+    b.set_rhs(tool_twist, bha_speed - bit_speed)
+    return bit_speed, tool_torque
+
+
+def add_oscillator(b: ModelBuilder, config: "ModelConfig", flow, oscillator_tool):
+    """The tool's impact torque (``pulses``: a phase state at the impact frequency f(q)); 0 otherwise."""
+    if config.oscillator != "pulses":
+        return ca.SX(0)
+    from .averaged import effective_flow
+    from .oscillator import impact_frequency_expr, impact_torque_expr
+    # The tool's closure is singular at q = 0: below 0.1 L/s its torque fades to zero
+    # (toolbox/averaged.py, OSCILLATOR_MIN_FLOW).  Impacts: +T on the bit, -T on the BHA.
+    q_eff, gate = effective_flow(flow)
+    phase = b.state("oscillator_phase", "cycles")
+    b.set_rhs(phase, impact_frequency_expr(oscillator_tool, q_eff))
+    return gate * impact_torque_expr(oscillator_tool, phase, q_eff)
+
+
+def bit_torque_expr(b: ModelBuilder, config: "ModelConfig", bit_speed, flow, oscillator_tool, bit_torque_law=None):
+    """The bit-rock torque at the bit: the law, its average over the oscillator's dither, or a given law."""
+    if config.oscillator == "averaged":
+        from .averaged import averaged_bit_torque_expr
+        return averaged_bit_torque_expr(config.bit_rock, bit_speed, b.P, flow, oscillator_tool)
+    if config.oscillator == "tabulated":
+        return bit_torque_law(config.bit_rock, bit_speed, b.P, flow)
+    from .bitrock import bit_rock_torque
+    return bit_rock_torque(config.bit_rock, bit_speed, b.P)
+
+
+def add_lateral_bha(b: ModelBuilder, config: "ModelConfig", bha_speed, T_bit):
+    """The Jeffcott-rotor BHA (Eq. 1-9) in Cartesian coordinates.
+
+    Returns ``(T_lat, finish, outputs)``: the lateral torque on the BHA (Eq. 9; 0 unless two-way),
+    a function ``finish(bha_accel)`` that sets the lateral accelerations once the BHA's angular
+    acceleration is known (the unbalance couples them), and the lateral outputs.
+    """
+    P = b.P
+    phi = b.state("bha_angle" if config.bit_dof else "bit_angle", "rad")
+    x, y = b.state("x", "m"), b.state("y", "m")
+    vx, vy = b.state("vx", "m/s"), b.state("vy", "m/s")
+    b.set_rhs(phi, bha_speed)
+    b.set_rhs(x, vx)
+    b.set_rhs(y, vy)
+    m_t, e = P["bha_mass"], P["eccentricity"]
+    L, R_co = P["bha_length"], 0.5 * P["bha_outer_diameter"]
+    c_h = P["hydraulic_damping"]
+    r = ca.sqrt(x**2 + y**2 + _RADIUS_EPS**2)
+    speed = ca.sqrt(vx**2 + vy**2 + _SPEED_EPS**2)
+    er_x, er_y = x / r, y / r
+    v_theta = (x * vy - y * vx) / r                       # r theta'
+    width = P["contact_width"]
+    F_n = P["contact_stiffness"] * width * softplus((r - P["radial_clearance"]) / width)
+    v_rel = bha_speed * R_co + v_theta                      # contact-point slip speed (Eq. 7)
+    F_fat = P["wall_friction"] * ca.tanh(v_rel / P["friction_velocity"]) * F_n
+    k_lat = (P["youngs_modulus"] * P["area_moment"] * math.pi**4 / (2 * L**3)
+             - T_bit * math.pi**3 / (2 * L**2) - P["wob"] * math.pi**2 / (2 * L))
+    cphi, sphi = ca.cos(phi), ca.sin(phi)
+    # Eq. 9, written without 1/r: r' sin(phi-theta) - r theta' cos(phi-theta) = vx sin(phi) - vy cos(phi).
+    cos_rel = (cphi * x + sphi * y) / r                     # cos(phi - theta)
+    sin_rel = (sphi * x - cphi * y) / r                     # sin(phi - theta)
+    T_lat_eq9 = (-c_h * speed * e * (vx * sphi - vy * cphi)
+                 - F_n * e * sin_rel
+                 - F_fat * (R_co - e * cos_rel))
+    T_lat = T_lat_eq9 if config.coupling == "two-way" else ca.SX(0)
+
+    def finish(bha_accel) -> None:
+        g_x = P["gravity"] * ca.sin(P["inclination"])
+        # Unbalance: m_t e (phi'^2 - i phi'') e^{i phi}  (m_t in both lines; seeds README item 6).
+        ax = (-c_h * speed * vx - k_lat * x + m_t * g_x + m_t * e * (bha_speed**2 * cphi + bha_accel * sphi)
+              - F_n * er_x + F_fat * er_y) / m_t
+        ay = (-c_h * speed * vy - k_lat * y + m_t * e * (bha_speed**2 * sphi - bha_accel * cphi)
+              - F_n * er_y - F_fat * er_x) / m_t
+        b.set_rhs(vx, ax)
+        b.set_rhs(vy, ay)
+
+    outputs = [
+        ("x", "m", x),
+        ("y", "m", y),
+        ("radial_displacement", "m", ca.sqrt(x**2 + y**2)),
+        ("whirl_angle", "rad", ca.atan2(y, x)),
+        ("contact_force", "N", F_n),
+        ("friction_force", "N", F_fat),
+        ("lateral_stiffness", "N/m", k_lat),
+        ("slip_velocity", "m/s", v_rel),
+    ]
+    return T_lat, finish, outputs
+
+
+def finish_top_drive(b: ModelBuilder, config: "ModelConfig", omega_td, command, surface_torque) -> list:
+    """The top drive's dynamics (motor torque limited; the speed loop's PI with anti-windup); its outputs."""
+    if config.top_drive == "speed":
+        return []
+    P = b.P
+    limit = P["motor_torque_limit"]
+    if config.top_drive == "torque":
+        demand = command
+    else:
+        integral = b.state("speed_loop_integral", "N m")
+        error = command - omega_td
+        demand = P["speed_loop_gain"] * error + integral
+    motor_torque = ca.fmin(ca.fmax(demand, -limit), limit)
+    if config.top_drive == "speed-loop":
+        # Back-calculation anti-windup with a 0.1 s time constant.
+        b.set_rhs(integral, P["speed_loop_integral_gain"] * error + (motor_torque - demand) / 0.1)
+    b.set_rhs(omega_td, (motor_torque - surface_torque) / P["top_drive_inertia"])
+    return [("motor_torque", "N m", motor_torque)]
+
+
+def model_name(config: "ModelConfig") -> str:
+    return "-".join(filter(None, [
+        "seed001", config.coupling,
+        None if config.bit_rock == "tucker-wang" else config.bit_rock,
+        None if config.string_elements == 1 else f"N{config.string_elements}",
+        None if config.top_drive == "speed" else f"td-{config.top_drive}",
+        "bit" if config.bit_dof else None,
+        "dist" if config.disturbance_input else None,
+        None if config.oscillator == "off" else f"osc-{config.oscillator}"]))
+
+
 def build_model(config: ModelConfig | None = None, parameter_names: tuple[str, ...] | None = None,
                 oscillator_tool=None, bit_torque_law=None) -> SymbolicModel:
-    """Build the symbolic plant.
+    """Build the symbolic plant by composing the subsystem builders.
 
     Parameters
     ----------
@@ -254,8 +496,6 @@ def build_model(config: ModelConfig | None = None, parameter_names: tuple[str, .
     -------
     SymbolicModel
     """
-    from .bitrock import bit_rock_torque
-
     config = config or ModelConfig()
     if (config.oscillator == "tabulated") != (bit_torque_law is not None):
         raise ValueError("oscillator = 'tabulated' needs a bit_torque_law (and a bit_torque_law needs "
@@ -266,212 +506,44 @@ def build_model(config: ModelConfig | None = None, parameter_names: tuple[str, .
     if config.oscillator in ("pulses", "averaged") and oscillator_tool is None:
         from .oscillator import seed000
         oscillator_tool = seed000()
-    p = ca.SX.sym("p", len(parameter_names))
-    P = {name: p[i] for i, name in enumerate(parameter_names)}
+    b = ModelBuilder(parameter_names)
+    P = b.P
 
-    states: list[ca.SX] = []
-    names: list[str] = []
-    units: list[str] = []
-    rhs: list[ca.SX] = []
-    inputs: list[tuple[str, str, ca.SX]] = []
-    out: list[tuple[str, str, ca.SX]] = []
-
-    def state(name: str, unit: str) -> ca.SX:
-        sym = ca.SX.sym(name)
-        states.append(sym)
-        names.append(name)
-        units.append(unit)
-        rhs.append(ca.SX(0))  # filled below
-        return sym
-
-    def set_rhs(sym: ca.SX, expr) -> None:
-        rhs[names.index(sym.name())] = expr
-
-    def add_input(name: str, unit: str) -> ca.SX:
-        sym = ca.SX.sym(name)
-        inputs.append((name, unit, sym))
-        return sym
-
-    N = config.string_elements
-    k_e = N * P["torsional_stiffness"]
-
-    # --- top drive --------------------------------------------------------------------------
-    if config.top_drive == "speed":
-        omega_td = add_input("top_drive_speed", "rad/s")
-    else:
-        command = add_input("motor_torque" if config.top_drive == "torque" else "speed_reference",
-                            "N m" if config.top_drive == "torque" else "rad/s")
-        omega_td = state("top_drive_speed", "rad/s")
-
-    # --- drill string: N twists and N node speeds (node N is the BHA) ------------------------
-    twists, speeds = [], []
-    for j in range(1, N + 1):
-        twists.append(state("twist" if N == 1 else f"twist_{j}", "rad"))
-        bottom = j == N
-        if bottom:
-            speeds.append(state("bha_speed" if config.bit_dof else "bit_speed", "rad/s"))
-        else:
-            speeds.append(state(f"pipe_speed_{j}", "rad/s"))
-    node_speed = [omega_td] + speeds
-    if N == 1:
-        node_inertia = [P["string_inertia"]]
-        c_e = P["torsional_damping"]
-        frame_damping = [ca.SX(0)]
-    else:
-        I_p = 3.0 * (P["string_inertia"] - P["bha_inertia"])
-        node_inertia = [I_p / N] * (N - 1) + [I_p / (2 * N) + P["bha_inertia"]]
-        # Rayleigh damping C = a M + b K, the split behind c_t = 0.35 I_m + 0.06 k_t, scaled so
-        # that it follows `torsional_damping`: relative dampers b k_e across each element and
-        # dampers a J_j from each node to the top-drive frame (like c_t (phi' - Omega) for N = 1).
-        # All-relative dampers N c_t would over-damp every mode above the first.
-        a, b = P["rayleigh_inertia"], P["rayleigh_stiffness"]
-        scale = P["torsional_damping"] / (a * P["string_inertia"] + b * P["torsional_stiffness"])
-        c_e = scale * b * k_e
-        frame_damping = [scale * a * node_inertia[j] * (omega_td - speeds[j]) for j in range(N)]
-    element_torque = [k_e * twists[j] + c_e * (node_speed[j] - node_speed[j + 1]) for j in range(N)]
-    for j in range(N):
-        set_rhs(twists[j], node_speed[j] - node_speed[j + 1])
-    bha_speed = speeds[-1]
-
-    # --- bit below the tool, and the oscillator -----------------------------------------------
-    flow = add_input("flow", "m^3/s") if config.oscillator != "off" else None
-    disturbance = add_input("bit_torque_disturbance", "N m") if config.disturbance_input else ca.SX(0)
-    if config.bit_dof:
-        tool_twist = state("tool_twist", "rad")
-        bit_speed = state("bit_speed", "rad/s")
-        tool_torque = P["tool_stiffness"] * tool_twist + P["tool_damping"] * (bha_speed - bit_speed)
-        set_rhs(tool_twist, bha_speed - bit_speed)
-    else:
-        bit_speed = bha_speed
-        tool_torque = None
-    if config.oscillator == "pulses":
-        from .averaged import effective_flow
-        from .oscillator import impact_frequency_expr, impact_torque_expr
-        # The tool's closure is singular at q = 0: below 0.1 L/s its torque fades to zero
-        # (toolbox/averaged.py, OSCILLATOR_MIN_FLOW).  Impacts: +T on the bit, -T on the BHA.
-        q_eff, gate = effective_flow(flow)
-        phase = state("oscillator_phase", "cycles")
-        set_rhs(phase, impact_frequency_expr(oscillator_tool, q_eff))
-        osc_torque = gate * impact_torque_expr(oscillator_tool, phase, q_eff)
-    else:
-        osc_torque = ca.SX(0)
-    if config.oscillator == "averaged":
-        from .averaged import averaged_bit_torque_expr
-        T_bit = averaged_bit_torque_expr(config.bit_rock, bit_speed, P, flow, oscillator_tool)
-    elif config.oscillator == "tabulated":
-        T_bit = bit_torque_law(config.bit_rock, bit_speed, P, flow)
-    else:
-        T_bit = bit_rock_torque(config.bit_rock, bit_speed, P)
-
-    # String torque at the surface: the top element plus the frame dampers' reaction (N > 1).
-    surface_torque = element_torque[0] + (sum(frame_damping[1:], frame_damping[0]) if N > 1 else 0)
+    omega_td, command = add_top_drive(b, config)
+    string = add_string(b, config, omega_td)
+    bha_speed = string.bha_speed
+    flow = b.input("flow", "m^3/s") if config.oscillator != "off" else None
+    disturbance = b.input("bit_torque_disturbance", "N m") if config.disturbance_input else ca.SX(0)
+    bit_speed, tool_torque = add_bit_and_tool(b, config, bha_speed)
+    osc_torque = add_oscillator(b, config, flow, oscillator_tool)
+    T_bit = bit_torque_expr(b, config, bit_speed, flow, oscillator_tool, bit_torque_law)
     # Load on the BHA node from below: the tool link (with the oscillator's reaction), or the bit itself.
     bha_load = (tool_torque + osc_torque) if config.bit_dof else T_bit - disturbance
 
-    # --- lateral BHA ---------------------------------------------------------------------------
-    T_lat = ca.SX(0)
-    lateral_out: list[tuple[str, str, ca.SX]] = []
-    if config.lateral:
-        phi = state("bha_angle" if config.bit_dof else "bit_angle", "rad")
-        x, y = state("x", "m"), state("y", "m")
-        vx, vy = state("vx", "m/s"), state("vy", "m/s")
-        set_rhs(phi, bha_speed)
-        set_rhs(x, vx)
-        set_rhs(y, vy)
-        m_t, e = P["bha_mass"], P["eccentricity"]
-        L, R_co = P["bha_length"], 0.5 * P["bha_outer_diameter"]
-        c_h = P["hydraulic_damping"]
-        r = ca.sqrt(x**2 + y**2 + _RADIUS_EPS**2)
-        speed = ca.sqrt(vx**2 + vy**2 + _SPEED_EPS**2)
-        er_x, er_y = x / r, y / r
-        v_theta = (x * vy - y * vx) / r                       # r theta'
-        width = P["contact_width"]
-        F_n = P["contact_stiffness"] * width * softplus((r - P["radial_clearance"]) / width)
-        v_rel = bha_speed * R_co + v_theta                      # contact-point slip speed (Eq. 7)
-        F_fat = P["wall_friction"] * ca.tanh(v_rel / P["friction_velocity"]) * F_n
-        k_lat = (P["youngs_modulus"] * P["area_moment"] * math.pi**4 / (2 * L**3)
-                 - T_bit * math.pi**3 / (2 * L**2) - P["wob"] * math.pi**2 / (2 * L))
-        cphi, sphi = ca.cos(phi), ca.sin(phi)
-        # Eq. 9, written without 1/r: r' sin(phi-theta) - r theta' cos(phi-theta) = vx sin(phi) - vy cos(phi).
-        cos_rel = (cphi * x + sphi * y) / r                     # cos(phi - theta)
-        sin_rel = (sphi * x - cphi * y) / r                     # sin(phi - theta)
-        T_lat_eq9 = (-c_h * speed * e * (vx * sphi - vy * cphi)
-                     - F_n * e * sin_rel
-                     - F_fat * (R_co - e * cos_rel))
-        if config.coupling == "two-way":
-            T_lat = T_lat_eq9
-    bha_accel = (element_torque[-1] + frame_damping[-1] - bha_load + T_lat) / node_inertia[-1]
-    set_rhs(bha_speed, bha_accel)
+    T_lat, finish_lateral, lateral_out = (add_lateral_bha(b, config, bha_speed, T_bit) if config.lateral
+                                          else (ca.SX(0), None, []))
+    N, speeds, inertia = config.string_elements, string.speeds, string.node_inertia
+    bha_accel = (string.element_torque[-1] + string.frame_damping[-1] - bha_load + T_lat) / inertia[-1]
+    b.set_rhs(bha_speed, bha_accel)
     for j in range(N - 1):
-        set_rhs(speeds[j], (element_torque[j] - element_torque[j + 1] + frame_damping[j]) / node_inertia[j])
+        b.set_rhs(speeds[j], (string.element_torque[j] - string.element_torque[j + 1] + string.frame_damping[j])
+                  / inertia[j])
     if config.bit_dof:
-        set_rhs(bit_speed, (tool_torque + osc_torque - T_bit + disturbance) / P["bit_inertia"])
+        b.set_rhs(bit_speed, (tool_torque + osc_torque - T_bit + disturbance) / P["bit_inertia"])
+    if finish_lateral is not None:
+        finish_lateral(bha_accel)
+    top_drive_out = finish_top_drive(b, config, omega_td, command, string.surface_torque)
 
-    if config.lateral:
-        g_x = P["gravity"] * ca.sin(P["inclination"])
-        # Unbalance: m_t e (phi'^2 - i phi'') e^{i phi}  (m_t in both lines; seeds README item 6).
-        ax = (-c_h * speed * vx - k_lat * x + m_t * g_x + m_t * e * (bha_speed**2 * cphi + bha_accel * sphi)
-              - F_n * er_x + F_fat * er_y) / m_t
-        ay = (-c_h * speed * vy - k_lat * y + m_t * e * (bha_speed**2 * sphi - bha_accel * cphi)
-              - F_n * er_y - F_fat * er_x) / m_t
-        set_rhs(vx, ax)
-        set_rhs(vy, ay)
-        lateral_out = [
-            ("x", "m", x),
-            ("y", "m", y),
-            ("radial_displacement", "m", ca.sqrt(x**2 + y**2)),
-            ("whirl_angle", "rad", ca.atan2(y, x)),
-            ("contact_force", "N", F_n),
-            ("friction_force", "N", F_fat),
-            ("lateral_stiffness", "N/m", k_lat),
-            ("slip_velocity", "m/s", v_rel),
-        ]
-
-    # --- top-drive dynamics -------------------------------------------------------------------
-    if config.top_drive != "speed":
-        limit = P["motor_torque_limit"]
-        if config.top_drive == "torque":
-            demand = command
-        else:
-            integral = state("speed_loop_integral", "N m")
-            error = command - omega_td
-            demand = P["speed_loop_gain"] * error + integral
-        motor_torque = ca.fmin(ca.fmax(demand, -limit), limit)
-        if config.top_drive == "speed-loop":
-            # Back-calculation anti-windup with a 0.1 s time constant.
-            set_rhs(integral, P["speed_loop_integral_gain"] * error + (motor_torque - demand) / 0.1)
-        set_rhs(omega_td, (motor_torque - surface_torque) / P["top_drive_inertia"])
-        out.append(("motor_torque", "N m", motor_torque))
-
-    total_twist = twists[0] if N == 1 else sum(twists[1:], twists[0])
-    out = [
+    b.outputs = [
         ("bit_speed", "rad/s", bit_speed),
-        ("twist", "rad", total_twist),
+        ("twist", "rad", string.total_twist),
         ("top_drive_speed", "rad/s", omega_td),
-        ("surface_torque", "N m", surface_torque),
+        ("surface_torque", "N m", string.surface_torque),
         ("bit_torque", "N m", T_bit),
         ("lateral_torque", "N m", T_lat),
-    ] + out + lateral_out
+    ] + top_drive_out + lateral_out
     if config.bit_dof:
-        out += [("bha_speed", "rad/s", bha_speed), ("tool_torque", "N m", tool_torque)]
+        b.outputs += [("bha_speed", "rad/s", bha_speed), ("tool_torque", "N m", tool_torque)]
     if config.oscillator != "off":
-        out += [("oscillator_torque", "N m", osc_torque), ("flow", "m^3/s", flow)]
-
-    label = "-".join(filter(None, [
-        "seed001", config.coupling,
-        None if config.bit_rock == "tucker-wang" else config.bit_rock,
-        None if N == 1 else f"N{N}",
-        None if config.top_drive == "speed" else f"td-{config.top_drive}",
-        "bit" if config.bit_dof else None,
-        "dist" if config.disturbance_input else None,
-        None if config.oscillator == "off" else f"osc-{config.oscillator}"]))
-    return SymbolicModel(
-        name=label,
-        config=config,
-        x=ca.vertcat(*states), u=ca.vertcat(*[i[2] for i in inputs]), p=p, rhs=ca.vertcat(*rhs),
-        y=ca.vertcat(*[o[2] for o in out]),
-        state_names=tuple(names), state_units=tuple(units),
-        input_names=tuple(i[0] for i in inputs), input_units=tuple(i[1] for i in inputs),
-        parameter_names=tuple(parameter_names),
-        output_names=tuple(o[0] for o in out), output_units=tuple(o[1] for o in out),
-    )
+        b.outputs += [("oscillator_torque", "N m", osc_torque), ("flow", "m^3/s", flow)]
+    return b.symbolic_model(model_name(config), config)
