@@ -19,7 +19,7 @@ import time
 
 import numpy as np
 
-__all__ = ["run", "format_report"]
+__all__ = ["run", "format_report", "TimedEstimator"]
 
 
 def _best(fn, repeats: int) -> float:
@@ -31,7 +31,7 @@ def _best(fn, repeats: int) -> float:
     return best
 
 
-class _Timed:
+class TimedEstimator:
     """Wraps an estimator and records the wall time of every update."""
 
     def __init__(self, inner):
@@ -87,7 +87,7 @@ def run(duration: float = 100.0, repeats: int = 3) -> dict:
         report["estimators"] = "controllers.estimation is not built yet"
         return report
     for name in names:
-        timed = _Timed(make_estimator(name))
+        timed = TimedEstimator(make_estimator(name))
         loop.run(controller, min(duration, 30.0), estimator=timed)
         ts = np.asarray(timed.times[1:])
         solves = getattr(timed.inner, "solve_times", None)

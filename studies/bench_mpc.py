@@ -64,7 +64,8 @@ def run(duration: float = 30.0) -> dict:
         report[f"nmpc_{solver}_fallbacks"] = int(np.sum(r.controller_status == 1))
     r = loop.run(LinearMPC(params), duration, controller_every=10)
     report["lmpc_median_ms"] = _ms(_controller_times(r))["median"]
-    ekf = _Timed(EKF())
+    from studies.bench_closed_loop import TimedEstimator
+    ekf = TimedEstimator(EKF())
     loop.run(make_baseline("softspeed", params), duration, estimator=ekf)
     report["ekf_median_us"] = float(np.median(ekf.times[1:]) * 1e6)
     mhe = MHE()
@@ -85,20 +86,6 @@ def run(duration: float = 30.0) -> dict:
     report["ipopt_speedup_vs_do_mpc"] = report["do_mpc_median_ms"] / report["nmpc_ipopt_median_ms"]
     report["do_mpc_version"] = do_mpc.__version__
     return _targets(report)
-
-
-class _Timed:
-    def __init__(self, inner):
-        self.inner, self.name, self.times = inner, inner.name, []
-
-    def reset(self, context):
-        self.inner.reset(context)
-
-    def update(self, t, measurement):
-        t0 = time.perf_counter()
-        out = self.inner.update(t, measurement)
-        self.times.append(time.perf_counter() - t0)
-        return out
 
 
 def _targets(report: dict) -> dict:

@@ -23,33 +23,26 @@ def register(sub) -> None:
     p.set_defaults(func=run)
 
 
+#: Benchmarks other than ``simulate``: target -> (module in studies/, its run() arguments from the flags).
+_TARGETS = {
+    "mpc": ("bench_mpc", lambda a: {"duration": min(a.duration, 30.0)}),
+    "sweep": ("bench_sweep", lambda a: {"duration": a.duration}),
+    "closed-loop": ("bench_closed_loop", lambda a: {"duration": a.duration, "repeats": a.repeats}),
+}
+
+
 def run(args) -> int:
     from studies import bench_simulate
     if args.duration <= 0 or args.scipy_horizon <= 0 or args.repeats < 1:
         raise ValueError("--duration and --scipy-horizon must be > 0, --repeats >= 1")
-    if args.target == "mpc":
-        from studies import bench_mpc
-        report = bench_mpc.run(duration=min(args.duration, 30.0))
+    if args.target in _TARGETS:
+        import importlib
+        module = importlib.import_module(f"studies.{_TARGETS[args.target][0]}")
+        report = module.run(**_TARGETS[args.target][1](args))
         if args.json:
             print_json(report)
         else:
-            print(bench_mpc.format_report(report))
-        return 0
-    if args.target == "sweep":
-        from studies import bench_sweep
-        report = bench_sweep.run(duration=args.duration)
-        if args.json:
-            print_json(report)
-        else:
-            print(bench_sweep.format_report(report))
-        return 0
-    if args.target == "closed-loop":
-        from studies import bench_closed_loop
-        report = bench_closed_loop.run(duration=args.duration, repeats=args.repeats)
-        if args.json:
-            print_json(report)
-        else:
-            print(bench_closed_loop.format_report(report))
+            print(module.format_report(report))
         return 0
     report = bench_simulate.run(duration=args.duration, scipy_horizon=args.scipy_horizon, repeats=args.repeats,
                                 scipy=not args.no_scipy, progress=not args.no_progress)
