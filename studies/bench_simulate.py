@@ -25,9 +25,11 @@ import numpy as np
 
 from toolbox.model import ModelConfig, build_model
 from toolbox.parameters import seed001
-from toolbox.simulation import Simulator
+from toolbox.metrics import compute_metrics
+from toolbox.radau import compiler_available
+from toolbox.simulation import DEFAULT_RTOL, Simulator
 
-__all__ = ["BENCH_CASES", "run", "format_report"]
+__all__ = ["BENCH_CASES", "ACCURACY_METRICS", "run", "accuracy", "format_report", "format_accuracy"]
 
 
 @dataclass(frozen=True)
@@ -44,6 +46,9 @@ BENCH_CASES = (
     BenchCase("one-way, case 2 (220 kN @ 12.57 rad/s)", "one-way", 220e3, 12.57, None),
     BenchCase("two-way, case 3 (220 kN @ 12.57 rad/s)", "two-way", 220e3, 12.57, 1.0),
 )
+
+#: Case metrics compared against the reference (issue 10: within 1 % over 100 s).
+ACCURACY_METRICS = ("ssi", "whirl_frequency_hz", "contact_fraction")
 
 SCIPY_LADDER = {"LSODA": (1e-6, 1e-8, 1e-10), "Radau": (1e-6, 1e-8)}
 
@@ -86,7 +91,9 @@ def _scipy_run(model, params, duration: float, dt: float, method: str, rtol: flo
 
 def _variants(coupling: str) -> dict:
     """Simulator settings to compare for a model: name -> Simulator keyword arguments."""
-    variants = {"cvodes": {}, "cvodes+jit": {"jit": True}}
+    variants = {"cvodes": {"solver": "cvodes"}, "cvodes+jit": {"solver": "cvodes", "jit": True}}
+    if coupling != "none" and compiler_available():
+        variants["radau"] = {"solver": "radau"}
     if coupling == "none":  # non-stiff: coarser output grid and the fixed-step scheme are fair game
         variants["cvodes dt=1e-2"] = {"dt": 1e-2}
         variants["rk4+jit dt=1e-2x10"] = {"solver": "rk4", "jit": True, "dt": 1e-2, "substeps": 10}
@@ -117,7 +124,7 @@ def run(duration: float = 100.0, scipy_horizon: float = 10.0, repeats: int = 3, 
         params = seed001().replace(wob=case.wob, surface_speed=case.surface_speed)
         model = build_model(ModelConfig(coupling=case.coupling))
         horizon = duration if case.coupling == "none" else min(scipy_horizon, duration)
-        reference = Simulator(model, rtol=1e-10, atol=1e-13).run(params, duration)
+        reference = Simulator(model, solver="cvodes", rtol=1e-10, atol=1e-13).run(params, duration)
         entry = {"case": case.name, "coupling": case.coupling, "target_s": case.target_s,
                  "reference": {"solver": "cvodes", "rtol": 1e-10, "atol": 1e-13,
                                "wall_s": reference.stats["wall_time_s"]}, "stickslip": []}
@@ -184,3 +191,89 @@ def format_report(report: dict) -> str:
             lines.append(f"  speed-up of {s['stickslip_variant']} vs scipy {s['scipy_method']} rtol {s['scipy_rtol']:.0e}"
                          f" over {s['horizon_s']:g} s: {s['ratio']:.1f}x ({tag}; target >= 10x)")
     return "\n".join(lines)
+
+
+def _relative(value, reference):
+    """|value - reference| / |reference|; an absolute difference where the reference is 0; None if absent."""
+    if value is None or reference is None:
+        return None if value is None and reference is None else float("inf")
+    return abs(value - reference) / abs(reference) if reference != 0 else abs(value)
+
+
+def accuracy(duration: float = 100.0, horizon: float = 10.0, window_start: float = 70.0, progress: bool = False,
+             solvers: tuple[str, ...] | None = None) -> dict:
+    """Each solver at its default tolerance against CVODES at rtol 1e-10, atol 1e-13, on the paper's five cases.
+
+    Per case and solver: wall time of ``duration`` s, the max bit-speed error [rad/s] over the first
+    ``horizon`` s, and the relative error of each of :data:`ACCURACY_METRICS` over
+    ``[window_start, duration]`` (the window of the paper's reproduction).  Returns a JSON-ready dict.
+    """
+    import sys
+
+    from tqdm import tqdm
+
+    from studies.reproduce_lateral_torsional import CASES
+    if solvers is None:
+        solvers = ("cvodes", "radau") if compiler_available() else ("cvodes",)
+    window_start = min(window_start, 0.7 * duration)
+    report = {"duration_s": duration, "horizon_s": horizon, "window_start_s": window_start,
+              "reference": {"solver": "cvodes", "rtol": 1e-10, "atol": 1e-13}, "cases": []}
+    paper_cases = [c for c in CASES if c.number is not None]
+    for case in tqdm(paper_cases, desc="bench simulate: accuracy", unit="case", file=sys.stderr,
+                     disable=not progress, dynamic_ncols=True, leave=False):
+        params = seed001().replace(wob=case.wob, surface_speed=case.surface_speed)
+        model = build_model(ModelConfig(coupling=case.coupling))
+        reference = Simulator(model, solver="cvodes", rtol=1e-10, atol=1e-13).run(params, duration)
+        ref_metrics = compute_metrics(reference, window_start=window_start)
+        n_h = int(round(horizon / reference.dt)) + 1
+        entry = {"case": case.number, "label": case.label, "reference_wall_s": reference.stats["wall_time_s"],
+                 "reference_metrics": {k: getattr(ref_metrics, k) for k in ACCURACY_METRICS}, "solvers": []}
+        for solver in solvers:
+            sim = Simulator(model, solver=solver)
+            sim.run(params, 2 * sim.dt)                      # warm-up: loads a compiled library once
+            result = sim.run(params, duration)
+            metrics = compute_metrics(result, window_start=window_start)
+            rel = {k: _relative(getattr(metrics, k), getattr(ref_metrics, k)) for k in ACCURACY_METRICS}
+            entry["solvers"].append({
+                "solver": solver, "rtol": DEFAULT_RTOL[solver], "wall_s": result.stats["wall_time_s"],
+                "nsteps": result.stats.get("nsteps"),
+                "max_bit_speed_error_horizon": float(np.max(np.abs(result["bit_speed"][:n_h]
+                                                                   - reference["bit_speed"][:n_h]))),
+                "metrics": {k: getattr(metrics, k) for k in ACCURACY_METRICS},
+                "relative_error": rel,
+                "bit_speed_within_1e-3": None,
+            })
+            row = entry["solvers"][-1]
+            row["bit_speed_within_1e-3"] = bool(row["max_bit_speed_error_horizon"] <= 1e-3)
+            row["metrics_within_1pct"] = bool(all(v is not None and v <= 0.01 for v in rel.values()))
+        walls = {r["solver"]: r["wall_s"] for r in entry["solvers"]}
+        if "radau" in walls:
+            entry["cvodes_over_radau"] = walls["cvodes"] / walls["radau"]
+        report["cases"].append(entry)
+    return report
+
+
+def format_accuracy(report: dict) -> str:
+    lines = [f"accuracy against cvodes rtol 1e-10 (the paper's five cases, {report['duration_s']:g} s each): "
+             f"bit speed over the first {report['horizon_s']:g} s (goal <= 1e-3 rad/s); SSI, whirl frequency and "
+             f"contact fraction over {report['window_start_s']:g}-{report['duration_s']:g} s (goal within 1 %)"]
+    for e in report["cases"]:
+        ref = e["reference_metrics"]
+        lines.append(f"  {e['label']}: reference SSI {_fmt(ref['ssi'])}, whirl {_fmt(ref['whirl_frequency_hz'])} Hz, "
+                     f"contact {_fmt(ref['contact_fraction'])} ({e['reference_wall_s']:.1f} s)")
+        for r in e["solvers"]:
+            rel = ", ".join(f"{k} {_pct(v)}" for k, v in r["relative_error"].items())
+            verdict = "ok" if r["bit_speed_within_1e-3"] and r["metrics_within_1pct"] else "GOAL MISSED"
+            lines.append(f"    {r['solver']:<7} rtol {r['rtol']:.0e} {r['wall_s']:7.2f} s  bit speed "
+                         f"{r['max_bit_speed_error_horizon']:.1e} rad/s; {rel}  [{verdict}]")
+        if "cvodes_over_radau" in e:
+            lines.append(f"    radau is {e['cvodes_over_radau']:.1f}x faster than cvodes here")
+    return "\n".join(lines)
+
+
+def _fmt(v) -> str:
+    return "none" if v is None else f"{v:.4g}"
+
+
+def _pct(v) -> str:
+    return "n/a" if v is None else ("inf" if v == float("inf") else f"{100 * v:.2f} %")

@@ -180,7 +180,7 @@ def test_save_load_round_trip(short_result, tmp_path):
         assert getattr(back, name) == getattr(res, name)
     assert back.parameters == res.parameters
     assert back.model == res.model and back.model["case"] == "unit-test"
-    assert back.stats["solver"] == "cvodes" and back.stats["rtol"] == res.stats["rtol"]
+    assert back.stats["solver"] == res.stats["solver"] and back.stats["rtol"] == res.stats["rtol"]
     np.testing.assert_array_equal(back["radial_displacement"], res["radial_displacement"])
 
 

@@ -28,7 +28,20 @@ from .serialization import jsonable
 
 __all__ = ["IntegrationError", "SimulationResult", "Simulator", "simulate", "jit_options"]
 
-SOLVERS = ("cvodes", "idas", "rk4")
+SOLVERS = ("auto", "cvodes", "idas", "rk4", "radau")
+
+#: Default relative tolerance per solver.  The same 1e-7 for all: with it Radau meets the accuracy
+#: goals against CVODES at rtol 1e-10 on the paper's five cases and CVODES misses them on three
+#: (docs/simulation-speed.md; `stickslip bench simulate`).
+DEFAULT_RTOL = {"cvodes": 1e-7, "idas": 1e-7, "rk4": 1e-7, "radau": 1e-7}
+
+
+def default_solver(model: SymbolicModel) -> str:
+    """``"radau"`` for a model with the lateral BHA (stiff contact, lightly damped radial mode) when a
+    C compiler is available, ``"cvodes"`` otherwise."""
+    from .radau import compiler_available
+    return "radau" if model.config.lateral and compiler_available() else "cvodes"
+
 
 #: Largest result (states, outputs, inputs and their working copies) a run may allocate [bytes].
 MAX_RESULT_BYTES = 4 * 2**30
@@ -211,23 +224,30 @@ class Simulator:
     model : SymbolicModel
     dt : float
         Output step [s]; inputs are held constant over each step.
-    solver : {"cvodes", "idas", "rk4"}
-        ``cvodes``/``idas``: SUNDIALS variable-step BDF (the coupled model is stiff: use these).
+    solver : {"auto", "cvodes", "idas", "rk4", "radau"}
+        ``auto`` (default): ``radau`` for models with the lateral BHA when a C compiler is found,
+        else ``cvodes``.
+        ``radau``: adaptive 3-stage Radau IIA, L-stable, compiled to C from the model
+        (:mod:`toolbox.radau`); on the coupled plant 3-6 times faster than CVODES at the same
+        accuracy (``stickslip bench simulate``).
+        ``cvodes``/``idas``: SUNDIALS variable-step BDF.
         ``rk4``: classical fixed-step Runge-Kutta, ``substeps`` steps per output step, unrolled
         and accumulated with ``mapaccum`` (JIT-compiled with ``jit=True``).  Only for
         non-stiff models (torsion alone): it is explicit, and on the coupled model's wall
         friction (~1e5 1/s) it would need steps of ~1e-5 s.
     rtol, atol : float
-        Integrator tolerances.  ``atol`` applies to all states (twist in rad,
+        Integrator tolerances; ``rtol`` defaults to :data:`DEFAULT_RTOL` of the solver (1e-7).
+        ``atol`` applies to all states (twist in rad,
         speeds in rad/s and m/s, positions in m): 1e-10 resolves positions of
         the 22.5 mm clearance to better than 1e-8 relative.
     chunk : float
         Length [s] of one integrator call; the error report resolves to a chunk.
     max_steps : int
         CVODES step limit between two output times (per output step ``dt``).
-    jit : bool
-        Compile the right-hand side and its Jacobian with the system C compiler (needs gcc;
-        ~0.2 s once per simulator for cvodes, ~1 s for rk4).  `stickslip bench simulate`
+    jit : bool, optional
+        Compile with the system C compiler (needs gcc): the right-hand side and its Jacobian for
+        cvodes (~0.2 s once per simulator), the accumulated steps for rk4 (~1 s).  Default: on for
+        radau (compiled once per model and machine, then loaded from a disk cache), off otherwise.  `stickslip bench simulate`
         measures what it gains.
     substeps : int
         RK4 steps per output step (``rk4`` only).
@@ -241,11 +261,17 @@ class Simulator:
 
     _resolves_pulses = False  # PulseSimulator sets this
 
-    def __init__(self, model: SymbolicModel, dt: float = 1e-3, solver: str = "cvodes", rtol: float = 1e-7,
-                 atol: float = 1e-10, chunk: float = 10.0, max_steps: int = 1_000_000, jit: bool = False,
+    def __init__(self, model: SymbolicModel, dt: float = 1e-3, solver: str = "auto", rtol: float | None = None,
+                 atol: float = 1e-10, chunk: float = 10.0, max_steps: int = 1_000_000, jit: bool | None = None,
                  substeps: int = 1, allow_stepping_over_pulses: bool = False):
         if solver not in SOLVERS:
             raise ValueError(f"solver = {solver!r}: must be one of {', '.join(SOLVERS)}")
+        if solver == "auto":
+            solver = "cvodes" if self._resolves_pulses else default_solver(model)
+        if rtol is None:
+            rtol = DEFAULT_RTOL[solver]
+        if jit is None:
+            jit = solver == "radau"
         if "oscillator_phase" in model.state_names and not (self._resolves_pulses or allow_stepping_over_pulses):
             raise ValueError(f"{model.name} resolves each oscillator impact (0.1 ms pulses) and a plain Simulator "
                              "steps over them: use toolbox.pulse_simulation.PulseSimulator (or "
@@ -264,7 +290,15 @@ class Simulator:
         if jit:
             opts.update(jit_options())
         self._opts = opts
-        if solver == "rk4":
+        self._radau = None
+        if solver == "radau":
+            if "oscillator_phase" in model.state_names:
+                raise ValueError("solver = 'radau' does not resolve the oscillator's 0.1 ms pulses (its error control "
+                                 "steps over them as BDF does): use toolbox.pulse_simulation.PulseSimulator")
+            from .radau import RadauIntegrator
+            self._radau = RadauIntegrator(model, self.dt, rtol=rtol, atol=atol, jit=jit)
+            self._integrator = self._one_step = None
+        elif solver == "rk4":
             if model.config.lateral or model.config.bit_dof:
                 raise ValueError(
                     f"solver = 'rk4' is for non-stiff models; {model.name} has wall friction or a stiff tool link "
@@ -285,6 +319,8 @@ class Simulator:
 
         ``t`` [s] is only used to say where a failure happened.
         """
+        if self._radau is not None:
+            return self._radau_integrate(np.asarray(x, float), np.asarray(u, float)[None, :], p, t)[0][-1]
         try:
             res = self._one_step(x0=x, u=u, p=p)
         except RuntimeError as err:
@@ -360,6 +396,16 @@ class Simulator:
         while k < n_steps:
             next_change = int(boundaries[np.searchsorted(boundaries, k, side="right")])
             m = min(self.steps_per_chunk, n_steps - k, next_change - k)
+            if self._radau is not None:
+                # One-step method: nothing to restart where the input jumps, so whole chunks.
+                m = min(self.steps_per_chunk, n_steps - k)
+                X[k + 1:k + 1 + m], stats = self._radau_integrate(X[k], U[k:k + m], pvec, float(t[k]))
+                for key, value in stats.items():
+                    counters[key] = counters.get(key, 0) + value
+                k += m
+                if bar is not None:
+                    bar.update(m * self.dt)
+                continue
             integrator = self._integrator if m == self.steps_per_chunk else self._partial(m)
             try:
                 res = integrator(x0=X[k], u=U[k:k + m].T, p=pvec)
@@ -389,6 +435,13 @@ class Simulator:
         return SimulationResult(t, X, Y, U_full, model.state_names, model.state_units, model.output_names,
                                 model.output_units, model.input_names, model.input_units, param_dict,
                                 model_meta, meta_stats)
+
+    def _radau_integrate(self, x0, U, pvec, t0: float):
+        from .radau import RadauFailure
+        try:
+            return self._radau.integrate(x0, U, pvec, t0=t0)
+        except RadauFailure as err:
+            raise IntegrationError(str(err), err.time, err.state, self.model.state_names) from err
 
     def _partial(self, m: int) -> ca.Function:
         key = ("partial", m)
@@ -475,7 +528,7 @@ def _last_line(err: Exception) -> str:
 
 
 def simulate(params: PlantParameters, coupling: str = "two-way", duration: float = 100.0, dt: float = 1e-3,
-             rtol: float = 1e-7, atol: float = 1e-10, **kwargs) -> SimulationResult:
+             rtol: float | None = None, atol: float = 1e-10, **kwargs) -> SimulationResult:
     """One-call simulation of the seed-001 plant from rest: builds the model and the simulator, runs.
 
     Parameters
@@ -490,7 +543,8 @@ def simulate(params: PlantParameters, coupling: str = "two-way", duration: float
     dt : float
         Output step [s] (inputs are held over each step).
     rtol, atol : float
-        CVODES tolerances.
+        Integrator tolerances (``rtol`` default: the solver's, see :class:`Simulator`; the solver
+        is Radau IIA for the coupled plant, CVODES for torsion alone).
     **kwargs
         Passed to :meth:`Simulator.run`: ``x0``, ``input_signal``, ``metadata``, ``progress``.
 
