@@ -81,6 +81,7 @@ def run(duration: float = 100.0, repeats: int = 3) -> dict:
               "open_loop_grid_s": grid, "open_loop_stepped_s": stepped_s, "ratio_closed_to_open_grid": closed / grid,
               "ratio_closed_to_open_stepped": closed / stepped_s,
               "targets": {"closed_loop_pi_s": 1.0, "ratio_closed_to_open_grid": 3.0}}
+    report["coupled"] = _coupled(min(duration, 30.0), repeats)
     from studies.closed_loop_study import estimator_names, make_estimator
     names = [n for n in estimator_names() if n not in ("none", "truth")]
     if not names:
@@ -104,6 +105,28 @@ def run(duration: float = 100.0, repeats: int = 3) -> dict:
     return report
 
 
+def _coupled(duration: float, repeats: int) -> dict:
+    """The closed loop on the two-way plant (case 3, stiff PI: stick-slip and rolling whirl) on each solver."""
+    from controllers.baselines import make_baseline
+    from toolbox.closed_loop import ClosedLoop
+    from toolbox.model import ModelConfig
+    from toolbox.parameters import seed001
+    from toolbox.radau import compiler_available
+    from toolbox.simulation import Simulator
+
+    params = seed001().replace(wob=220e3, surface_speed=12.57)
+    loop = ClosedLoop(ModelConfig(coupling="two-way", top_drive="torque"), params)
+    controller = make_baseline("stiff-pi", params)
+    out = {"case": "two-way, 220 kN @ 12.57 rad/s, stiff PI", "duration_s": duration, "wall_s": {}}
+    for solver in ("cvodes", "radau") if compiler_available() else ("cvodes",):
+        loop.simulator = Simulator(loop.model, dt=loop.sample_time, solver=solver)
+        loop.run(controller, 0.5)  # warm-up (loads the compiled library)
+        out["wall_s"][solver] = _best(lambda: loop.run(controller, duration), min(repeats, 2))
+    if "radau" in out["wall_s"]:
+        out["cvodes_over_radau"] = out["wall_s"]["cvodes"] / out["wall_s"]["radau"]
+    return out
+
+
 def format_report(report: dict) -> str:
     lines = [f"stickslip bench closed-loop: torsional plant, SoftSpeed-like PI at {1 / report['drive_sample_time_s']:g} Hz, "
              f"{report['duration_s']:g} s simulated (best of the repeats)",
@@ -112,6 +135,11 @@ def format_report(report: dict) -> str:
              f"  open loop, stepped sample by sample       {report['open_loop_stepped_s']:.3f} s",
              f"  ratio closed / open (grid)                {report['ratio_closed_to_open_grid']:.1f}x  (target <= 3x)",
              f"  ratio closed / open (stepped)             {report['ratio_closed_to_open_stepped']:.2f}x"]
+    c = report.get("coupled")
+    if c:
+        walls = ", ".join(f"{k} {v:.2f} s" for k, v in c["wall_s"].items())
+        ratio = f" (radau {c['cvodes_over_radau']:.1f}x faster)" if "cvodes_over_radau" in c else ""
+        lines.append(f"  closed loop on the coupled plant, {c['case']}, {c['duration_s']:g} s: {walls}{ratio}")
     if isinstance(report.get("estimators"), str):
         lines.append(f"  estimators: {report['estimators']}")
     for key, unit, target in (("ekf_update_us", "us", 50.0), ("mhe_step_ms", "ms", 5.0)):

@@ -33,7 +33,7 @@ def _variants():
     tool = seed000()
 
     def base(jit):
-        return Simulator(build_model(ModelConfig(coupling="one-way")), jit=jit)
+        return Simulator(build_model(ModelConfig(coupling="one-way")), jit=jit or None)  # None: the solver's default (radau compiles)
 
     def pulses(jit):
         m = build_model(ModelConfig(coupling="one-way", bit_dof=True, oscillator="pulses"), oscillator_tool=tool)
@@ -41,7 +41,7 @@ def _variants():
 
     def averaged(jit):
         m = build_model(ModelConfig(coupling="one-way", oscillator="averaged"), oscillator_tool=tool)
-        return Simulator(m, jit=jit)
+        return Simulator(m, jit=jit or None)
 
     def torsional_pulses(jit):
         m = build_model(ModelConfig(coupling="none", bit_dof=True, oscillator="pulses"), oscillator_tool=tool)

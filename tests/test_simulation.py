@@ -223,7 +223,7 @@ def test_integration_error_localised(one_way):
     # max_steps limits the steps per output interval (CVODES mxstep per call; see the report).
     # 40 steps per ms suffice for the free whirl but not for the first impact (4.446 s): the
     # failure is reported for the 1 s chunk starting at 4 s, with the state there.
-    sim = Simulator(one_way, chunk=1.0, max_steps=40, rtol=1e-7, atol=1e-10)
+    sim = Simulator(one_way, solver="cvodes", chunk=1.0, max_steps=40, rtol=1e-7, atol=1e-10)
     with pytest.raises(IntegrationError) as err:
         sim.run(PARAMS, 6.0)
     e = err.value
@@ -232,7 +232,7 @@ def test_integration_error_localised(one_way):
     assert "t = 4 s" in msg
     for name in one_way.state_names:
         assert f"{name}=" in msg
-    good = Simulator(one_way, chunk=1.0, rtol=1e-7, atol=1e-10).run(PARAMS, 4.0)
+    good = Simulator(one_way, solver="cvodes", chunk=1.0, rtol=1e-7, atol=1e-10).run(PARAMS, 4.0)
     np.testing.assert_allclose(e.state, good.states[-1], rtol=1e-12, atol=1e-15)
 
 
@@ -240,7 +240,7 @@ def test_integration_error_in_tail_chunk(one_way):
     # The same limit applies to the last, partial chunk (4.0-4.8 s of a 4.8 s run; the limit is
     # hit at ~4.55 s with 30-50 steps, measured).
     with pytest.raises(IntegrationError) as err:
-        Simulator(one_way, chunk=1.0, max_steps=40, rtol=1e-7, atol=1e-10).run(PARAMS, 4.8)
+        Simulator(one_way, solver="cvodes", chunk=1.0, max_steps=40, rtol=1e-7, atol=1e-10).run(PARAMS, 4.8)
     assert err.value.time == pytest.approx(4.0)
 
 

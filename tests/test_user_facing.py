@@ -179,12 +179,35 @@ def test_bench_duration_reaches_the_oscillator_section(cli, monkeypatch):
         return {"case": "c", "duration_s": kw["duration"], "repeats": 1, "target_s": 5.0, "rows": [],
                 "best_pulse_resolved_s": 1.0, "no_oscillator_s": 0.5, "meets_target": None}
 
+    def fake_accuracy(**kw):
+        seen["accuracy"] = kw["duration"]
+        return {"duration_s": kw["duration"], "horizon_s": 10.0, "window_start_s": 4.9, "cases": []}
+
     monkeypatch.setattr(bench_simulate, "run", fake_simulate)
+    monkeypatch.setattr(bench_simulate, "accuracy", fake_accuracy)
     monkeypatch.setattr(bench_oscillator, "run", fake_oscillator)
     code, out, err = cli("bench", "simulate", "--duration", "7", "--no-progress")
     assert code == 0, err
-    assert seen == {"simulate": 7.0, "oscillator": 7.0}
-    assert "target is for 100 s" in out
+    assert seen == {"simulate": 7.0, "oscillator": 7.0, "accuracy": 7.0}
+    assert "target is for 100 s" in out and "accuracy against cvodes rtol 1e-10" in out
+    seen.clear()
+    code, out, err = cli("bench", "simulate", "--duration", "7", "--no-progress", "--no-accuracy")
+    assert code == 0, err
+    assert "accuracy" not in seen
+
+
+def test_bench_accuracy_table_names_a_missed_goal():
+    from studies.bench_simulate import format_accuracy
+    row = {"solver": "cvodes", "rtol": 1e-7, "wall_s": 4.8, "max_bit_speed_error_horizon": 6e-3,
+           "relative_error": {"ssi": 1e-4, "whirl_frequency_hz": 0.0, "contact_fraction": 0.0},
+           "bit_speed_within_1e-3": False, "metrics_within_1pct": True}
+    ok = {**row, "solver": "radau", "wall_s": 2.0, "max_bit_speed_error_horizon": 4e-5, "bit_speed_within_1e-3": True}
+    report = {"duration_s": 100.0, "horizon_s": 10.0, "window_start_s": 70.0, "cases": [
+        {"label": "case 3", "reference_wall_s": 8.0, "cvodes_over_radau": 2.4, "solvers": [row, ok],
+         "reference_metrics": {"ssi": 0.002, "whirl_frequency_hz": -7.59, "contact_fraction": 1.0}}]}
+    text = format_accuracy(report)
+    assert "cvodes  rtol 1e-07" in text and "GOAL MISSED" in text.splitlines()[2]
+    assert "[ok]" in text.splitlines()[3] and "2.4x faster" in text
 
 
 # -- every figure command writes its files -------------------------------------------------------

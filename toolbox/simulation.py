@@ -36,11 +36,20 @@ SOLVERS = ("auto", "cvodes", "idas", "rk4", "radau")
 DEFAULT_RTOL = {"cvodes": 1e-7, "idas": 1e-7, "rk4": 1e-7, "radau": 1e-7}
 
 
+#: ``auto`` uses Radau only on models at most this large (states; scalar operations of the
+#: right-hand side).  Radau evaluates the right-hand side ~16 times per step and compiles its
+#: elimination unrolled: on the averaged-oscillator model (1e4 operations) it compiles for 45 s and
+#: runs no faster than CVODES, on the N = 10 string (25 states) it gains 20 % for a 5 s compile.
+RADAU_AUTO_LIMITS = {"states": 12, "rhs_operations": 1000}
+
+
 def default_solver(model: SymbolicModel) -> str:
-    """``"radau"`` for a model with the lateral BHA (stiff contact, lightly damped radial mode) when a
-    C compiler is available, ``"cvodes"`` otherwise."""
+    """``"radau"`` for a small model with the lateral BHA (stiff contact, lightly damped radial mode)
+    when a C compiler is available (:data:`RADAU_AUTO_LIMITS`), ``"cvodes"`` otherwise."""
     from .radau import compiler_available
-    return "radau" if model.config.lateral and compiler_available() else "cvodes"
+    small = (model.nx <= RADAU_AUTO_LIMITS["states"]
+             and model.ode_function().n_instructions() <= RADAU_AUTO_LIMITS["rhs_operations"])
+    return "radau" if model.config.lateral and small and compiler_available() else "cvodes"
 
 
 #: Largest result (states, outputs, inputs and their working copies) a run may allocate [bytes].
@@ -225,8 +234,9 @@ class Simulator:
     dt : float
         Output step [s]; inputs are held constant over each step.
     solver : {"auto", "cvodes", "idas", "rk4", "radau"}
-        ``auto`` (default): ``radau`` for models with the lateral BHA when a C compiler is found,
-        else ``cvodes``.
+        ``auto`` (default): ``radau`` for models with the lateral BHA when a C compiler is found
+        and the model is small (:data:`RADAU_AUTO_LIMITS`: the seed-001 plant with a rigid or a
+        separate bit, any top drive), else ``cvodes``.
         ``radau``: adaptive 3-stage Radau IIA, L-stable, compiled to C from the model
         (:mod:`toolbox.radau`); on the coupled plant 3-6 times faster than CVODES at the same
         accuracy (``stickslip bench simulate``).
@@ -243,7 +253,8 @@ class Simulator:
     chunk : float
         Length [s] of one integrator call; the error report resolves to a chunk.
     max_steps : int
-        CVODES step limit between two output times (per output step ``dt``).
+        CVODES step limit between two output times (per output step ``dt``); Radau has its
+        ``min_step`` instead (:class:`toolbox.radau.RadauIntegrator`).
     jit : bool, optional
         Compile with the system C compiler (needs gcc): the right-hand side and its Jacobian for
         cvodes (~0.2 s once per simulator), the accumulated steps for rk4 (~1 s).  Default: on for
@@ -292,7 +303,7 @@ class Simulator:
         self._opts = opts
         self._radau = None
         if solver == "radau":
-            if "oscillator_phase" in model.state_names:
+            if "oscillator_phase" in model.state_names and not self._resolves_pulses:
                 raise ValueError("solver = 'radau' does not resolve the oscillator's 0.1 ms pulses (its error control "
                                  "steps over them as BDF does): use toolbox.pulse_simulation.PulseSimulator")
             from .radau import RadauIntegrator

@@ -18,6 +18,9 @@ def register(sub) -> None:
                    help="horizon of the scipy comparison for the coupled cases (10)")
     p.add_argument("--repeats", type=int, default=3, help="timed repeats, best kept (3)")
     p.add_argument("--no-scipy", action="store_true", help="skip the scipy comparison")
+    p.add_argument("--no-accuracy", action="store_true",
+                   help="simulate: skip the accuracy table (each solver against CVODES at rtol 1e-10 on the paper's five "
+                        "cases, about 2 min)")
     p.add_argument("--json", action="store_true", help="print the report as JSON")
     p.add_argument("--no-progress", action="store_true", help="no progress bar on standard error")
     p.set_defaults(func=run)
@@ -46,6 +49,8 @@ def run(args) -> int:
         return 0
     report = bench_simulate.run(duration=args.duration, scipy_horizon=args.scipy_horizon, repeats=args.repeats,
                                 scipy=not args.no_scipy, progress=not args.no_progress)
+    if not args.no_accuracy:
+        report["accuracy"] = bench_simulate.accuracy(duration=args.duration, progress=not args.no_progress)
     extra = _extensions(args)
     if extra:
         report["extensions"] = extra
@@ -53,6 +58,9 @@ def run(args) -> int:
         print_json(report)
     else:
         print(bench_simulate.format_report(report))
+        if "accuracy" in report:
+            print()
+            print(bench_simulate.format_accuracy(report["accuracy"]))
         for text in extra.get("_text", {}).values():
             print()
             print(text)
