@@ -201,12 +201,15 @@ def _relative(value, reference):
 
 
 def accuracy(duration: float = 100.0, horizon: float = 10.0, window_start: float = 70.0, progress: bool = False,
-             solvers: tuple[str, ...] | None = None) -> dict:
-    """Each solver at its default tolerance against CVODES at rtol 1e-10, atol 1e-13, on the paper's five cases.
+             solvers: tuple[tuple[str, float], ...] | None = None) -> dict:
+    """Solvers against CVODES at rtol 1e-10, atol 1e-13, on the paper's five cases.
 
-    Per case and solver: wall time of ``duration`` s, the max bit-speed error [rad/s] over the first
-    ``horizon`` s, and the relative error of each of :data:`ACCURACY_METRICS` over
-    ``[window_start, duration]`` (the window of the paper's reproduction).  Returns a JSON-ready dict.
+    ``solvers``: (solver, rtol) pairs; default CVODES and Radau at their default rtol (1e-7), and
+    CVODES at 1e-9, the loosest tolerance at which CVODES meets the goals on all five cases (its
+    time is the fair, matched-accuracy comparison).  Per case and solver: wall time of ``duration``
+    s, the max bit-speed error [rad/s] over the first ``horizon`` s, and the relative error of each
+    of :data:`ACCURACY_METRICS` over ``[window_start, duration]`` (the window of the paper's
+    reproduction).  Returns a JSON-ready dict.
     """
     import sys
 
@@ -214,7 +217,9 @@ def accuracy(duration: float = 100.0, horizon: float = 10.0, window_start: float
 
     from studies.reproduce_lateral_torsional import CASES
     if solvers is None:
-        solvers = ("cvodes", "radau") if compiler_available() else ("cvodes",)
+        solvers = (("cvodes", DEFAULT_RTOL["cvodes"]), ("cvodes", 1e-9))
+        if compiler_available():
+            solvers += (("radau", DEFAULT_RTOL["radau"]),)
     window_start = min(window_start, 0.7 * duration)
     report = {"duration_s": duration, "horizon_s": horizon, "window_start_s": window_start,
               "reference": {"solver": "cvodes", "rtol": 1e-10, "atol": 1e-13}, "cases": []}
@@ -228,14 +233,14 @@ def accuracy(duration: float = 100.0, horizon: float = 10.0, window_start: float
         n_h = int(round(horizon / reference.dt)) + 1
         entry = {"case": case.number, "label": case.label, "reference_wall_s": reference.stats["wall_time_s"],
                  "reference_metrics": {k: getattr(ref_metrics, k) for k in ACCURACY_METRICS}, "solvers": []}
-        for solver in solvers:
-            sim = Simulator(model, solver=solver)
+        for solver, rtol in solvers:
+            sim = Simulator(model, solver=solver, rtol=rtol)
             sim.run(params, 2 * sim.dt)                      # warm-up: loads a compiled library once
             result = sim.run(params, duration)
             metrics = compute_metrics(result, window_start=window_start)
             rel = {k: _relative(getattr(metrics, k), getattr(ref_metrics, k)) for k in ACCURACY_METRICS}
             entry["solvers"].append({
-                "solver": solver, "rtol": DEFAULT_RTOL[solver], "wall_s": result.stats["wall_time_s"],
+                "solver": solver, "rtol": rtol, "wall_s": result.stats["wall_time_s"],
                 "nsteps": result.stats.get("nsteps"),
                 "max_bit_speed_error_horizon": float(np.max(np.abs(result["bit_speed"][:n_h]
                                                                    - reference["bit_speed"][:n_h]))),
@@ -246,9 +251,12 @@ def accuracy(duration: float = 100.0, horizon: float = 10.0, window_start: float
             row = entry["solvers"][-1]
             row["bit_speed_within_1e-3"] = bool(row["max_bit_speed_error_horizon"] <= 1e-3)
             row["metrics_within_1pct"] = bool(all(v is not None and v <= 0.01 for v in rel.values()))
-        walls = {r["solver"]: r["wall_s"] for r in entry["solvers"]}
-        if "radau" in walls:
-            entry["cvodes_over_radau"] = walls["cvodes"] / walls["radau"]
+        walls = {(r["solver"], r["rtol"]): r["wall_s"] for r in entry["solvers"]}
+        radau_wall = walls.get(("radau", DEFAULT_RTOL["radau"]))
+        if radau_wall:
+            entry["cvodes_over_radau"] = walls.get(("cvodes", DEFAULT_RTOL["cvodes"]), float("nan")) / radau_wall
+            if ("cvodes", 1e-9) in walls:
+                entry["cvodes_1e-9_over_radau"] = walls[("cvodes", 1e-9)] / radau_wall
         report["cases"].append(entry)
     return report
 
@@ -267,7 +275,9 @@ def format_accuracy(report: dict) -> str:
             lines.append(f"    {r['solver']:<7} rtol {r['rtol']:.0e} {r['wall_s']:7.2f} s  bit speed "
                          f"{r['max_bit_speed_error_horizon']:.1e} rad/s; {rel}  [{verdict}]")
         if "cvodes_over_radau" in e:
-            lines.append(f"    radau is {e['cvodes_over_radau']:.1f}x faster than cvodes here")
+            matched = (f", {e['cvodes_1e-9_over_radau']:.1f}x faster than cvodes at rtol 1e-9"
+                       if "cvodes_1e-9_over_radau" in e else "")
+            lines.append(f"    radau is {e['cvodes_over_radau']:.1f}x faster than cvodes at the same rtol{matched}")
     return "\n".join(lines)
 
 

@@ -201,3 +201,16 @@ def test_bad_settings_are_refused():
                           ({"dt": 1e-2, "attempts_per_interval": 0}, "attempts_per_interval")):
         with pytest.raises(ValueError, match=match):
             RadauIntegrator(model, jit=False, **kwargs)
+
+
+@needs_compiler
+def test_compiled_output_map_matches_the_plain_output_function():
+    # Radau runs evaluate the outputs through a compiled map over blocks of OUTPUT_BLOCK samples;
+    # the tail goes through the plain function.  Same numbers to round-off (FMA contraction: 1e-12).
+    model = build_model(ModelConfig(coupling="two-way"))
+    params = seed001().replace(wob=220e3, surface_speed=12.57)
+    result = Simulator(model).run(params, 2.5)              # 2501 samples: one block and a tail
+    plain = np.asarray(model.output_function()(result.states.T, result.inputs.T,
+                                               model.parameter_vector(params)[:, None])).T
+    scale = np.maximum(np.abs(plain).max(axis=0), 1e-300)
+    assert np.max(np.abs(result.outputs - plain) / scale) < 1e-12

@@ -207,7 +207,7 @@ def test_bench_accuracy_table_names_a_missed_goal():
          "reference_metrics": {"ssi": 0.002, "whirl_frequency_hz": -7.59, "contact_fraction": 1.0}}]}
     text = format_accuracy(report)
     assert "cvodes  rtol 1e-07" in text and "GOAL MISSED" in text.splitlines()[2]
-    assert "[ok]" in text.splitlines()[3] and "2.4x faster" in text
+    assert "[ok]" in text.splitlines()[3] and "2.4x faster than cvodes at the same rtol" in text
 
 
 # -- every figure command writes its files -------------------------------------------------------

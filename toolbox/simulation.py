@@ -488,10 +488,34 @@ class Simulator:
             raise ValueError("input signal must be finite")
         return U
 
+    #: Columns per call of the compiled output map (Radau runs: there the outputs of a 100 s run
+    #: cost 0.28 s in the CasADi virtual machine, a fifth of the integration).
+    OUTPUT_BLOCK = 2000
+
     def _evaluate_outputs(self, X: np.ndarray, U: np.ndarray, pvec: np.ndarray) -> np.ndarray:
         # A Function called on n columns evaluates column-wise; p broadcasts (one column).
-        Y = self.model.output_function()(X.T, U.T, pvec[:, None])
-        return np.asarray(Y).reshape(self.model.ny, -1).T
+        f = self.model.output_function()
+        n, block = len(X), self.OUTPUT_BLOCK
+        mapped = self._output_map() if n >= block else None
+        if mapped is None:
+            return np.asarray(f(X.T, U.T, pvec[:, None])).reshape(self.model.ny, -1).T
+        Y = np.empty((n, self.model.ny))
+        full = n - n % block
+        for k in range(0, full, block):
+            Y[k:k + block] = np.asarray(mapped(X[k:k + block].T, U[k:k + block].T, pvec)).T
+        if full < n:
+            Y[full:] = np.asarray(f(X[full:].T, U[full:].T, pvec[:, None])).reshape(self.model.ny, -1).T
+        return Y
+
+    def _output_map(self):
+        """The output function mapped over OUTPUT_BLOCK columns and compiled (Radau runs only)."""
+        if self._radau is None or not self.jit:
+            return None
+        if "_output_map_fn" not in self.__dict__:
+            from .radau import compiled
+            f = self.model.output_function()
+            self._output_map_fn = compiled(f.map(f"{f.name()}_map", "serial", self.OUTPUT_BLOCK, [2], []))
+        return self._output_map_fn
 
 
 def _rk4_step(model: SymbolicModel, dt: float, substeps: int) -> ca.Function:
