@@ -483,7 +483,8 @@ class ClosedLoop:
     tool : optional
         The oscillator tool (default: the seed-000 tool when the plant has an oscillator).
     rtol, atol : float
-        Tolerances of the plant's integrator (CVODES).
+        Tolerances of the plant's integrator (the solver ``Simulator`` picks: Radau IIA for the
+        coupled plant, CVODES for torsion alone).
 
     The integrator is built once; :meth:`run` can be called many times (a sweep reuses it).
     """
