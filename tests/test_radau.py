@@ -214,3 +214,31 @@ def test_compiled_output_map_matches_the_plain_output_function():
                                                model.parameter_vector(params)[:, None])).T
     scale = np.maximum(np.abs(plain).max(axis=0), 1e-300)
     assert np.max(np.abs(result.outputs - plain) / scale) < 1e-12
+
+
+@needs_compiler
+def test_an_unwritable_cache_falls_back_to_the_temporary_directory(tmp_path, monkeypatch):
+    blocked = tmp_path / "file"
+    blocked.write_text("not a directory")
+    monkeypatch.setattr(radau, "CACHE_DIR", blocked / "compiled")      # mkdir fails: a file is in the way
+    monkeypatch.setattr(radau, "_LOADED", {})
+    (tmp_path / "tmp").mkdir()
+    monkeypatch.setattr(radau.tempfile, "gettempdir", lambda: str(tmp_path / "tmp"))
+    RadauIntegrator(_oscillator(10.0, 0.05), 1e-2, rtol=1e-6)
+    assert list((tmp_path / "tmp").glob("stickslip-compiled-*/*.so"))
+
+
+def test_auto_falls_back_to_cvodes_when_compiling_fails(monkeypatch):
+    # A broken compiler must not cost the user the run: `auto` warns and uses CVODES; asking for
+    # radau by name gets the error itself.
+    monkeypatch.setattr(radau, "_LOADED", {})
+    monkeypatch.setattr(radau, "_compiler", lambda: "false")           # /bin/false: exits 1
+    monkeypatch.setattr(radau, "CACHE_DIR", radau.CACHE_DIR / "never-built")
+    model = build_model(ModelConfig(coupling="two-way"))
+    with pytest.warns(RuntimeWarning, match="using CVODES"):
+        sim = Simulator(model)
+    assert sim.solver == "cvodes" and not sim.jit
+    result = sim.run(seed001().replace(wob=160e3, surface_speed=10.47), 0.5)
+    assert result.stats["solver"] == "cvodes" and np.all(np.isfinite(result.states))
+    with pytest.raises(RuntimeError, match="failed"):
+        Simulator(model, solver="radau")

@@ -251,6 +251,22 @@ def _machine_tag() -> str:
     return f"{platform.machine()}|{cpu}|{ca.__version__}"
 
 
+def _writable_cache() -> Path:
+    """CACHE_DIR, or a per-user directory under the system temporary directory when CACHE_DIR cannot
+    be written (a read-only home): the compiled code is then rebuilt once per boot, not lost."""
+    for candidate in (CACHE_DIR, Path(tempfile.gettempdir()) / f"stickslip-compiled-{os.getuid()}"):
+        try:
+            candidate.mkdir(parents=True, exist_ok=True)
+            probe = candidate / f".probe.{os.getpid()}"
+            probe.write_bytes(b"")
+            probe.unlink()
+            return candidate
+        except OSError:
+            continue
+    raise RuntimeError(f"cannot write compiled code to {CACHE_DIR} nor to the temporary directory "
+                       "(set STICKSLIP_CACHE to a writable directory)")
+
+
 def compiled(fn: ca.Function) -> ca.Function:
     """``fn`` compiled to a shared library with the system C compiler, cached on disk.
 
@@ -270,12 +286,12 @@ def compiled(fn: ca.Function) -> ca.Function:
         key = hashlib.sha256("\n".join([source, " ".join(_COMPILER_FLAGS), cc, _machine_tag()]).encode()).hexdigest()[:24]
         if key in _LOADED:
             return _LOADED[key]
-        CACHE_DIR.mkdir(parents=True, exist_ok=True)
-        library = CACHE_DIR / f"{fn.name()}_{key}.so"
+        cache = _writable_cache()
+        library = cache / f"{fn.name()}_{key}.so"
         if not library.exists():
             c_file = Path(scratch) / f"{fn.name()}.c"
             c_file.write_text(source)
-            partial = CACHE_DIR / f".{library.name}.{os.getpid()}.tmp"
+            partial = cache / f".{library.name}.{os.getpid()}.tmp"
             result = subprocess.run([cc, *_COMPILER_FLAGS, str(c_file), "-o", str(partial), "-lm"],
                                     capture_output=True, text=True)
             if result.returncode != 0:

@@ -277,6 +277,7 @@ class Simulator:
                  substeps: int = 1, allow_stepping_over_pulses: bool = False):
         if solver not in SOLVERS:
             raise ValueError(f"solver = {solver!r}: must be one of {', '.join(SOLVERS)}")
+        requested = solver
         if solver == "auto":
             solver = "cvodes" if self._resolves_pulses else default_solver(model)
         if rtol is None:
@@ -302,12 +303,26 @@ class Simulator:
             opts.update(jit_options())
         self._opts = opts
         self._radau = None
+        if solver == "radau" and requested == "auto" and jit:
+            # auto promised a working simulator: if compiling fails (a broken compiler, no writable
+            # cache), say so and fall back to CVODES rather than refuse the run.
+            from .radau import RadauIntegrator
+            try:
+                self._radau = RadauIntegrator(model, self.dt, rtol=rtol, atol=atol, jit=True)
+            except RuntimeError as err:
+                import warnings
+                warnings.warn(f"Radau could not be compiled ({_last_line(err)}); using CVODES", RuntimeWarning,
+                              stacklevel=2)
+                solver, jit = "cvodes", False
+                self.solver, self.jit = solver, jit
+                self._opts = opts = {"reltol": rtol, "abstol": atol, "max_num_steps": max_steps}
         if solver == "radau":
             if "oscillator_phase" in model.state_names and not self._resolves_pulses:
                 raise ValueError("solver = 'radau' does not resolve the oscillator's 0.1 ms pulses (its error control "
                                  "steps over them as BDF does): use toolbox.pulse_simulation.PulseSimulator")
             from .radau import RadauIntegrator
-            self._radau = RadauIntegrator(model, self.dt, rtol=rtol, atol=atol, jit=jit)
+            if self._radau is None:
+                self._radau = RadauIntegrator(model, self.dt, rtol=rtol, atol=atol, jit=jit)
             self._integrator = self._one_step = None
         elif solver == "rk4":
             if model.config.lateral or model.config.bit_dof:
