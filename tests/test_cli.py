@@ -82,3 +82,21 @@ def test_console_script_entry_point():
                           timeout=120)
     assert proc.returncode == 0
     assert "eccentricity" in proc.stdout
+
+
+def test_simulate_solver_flag_names_the_integrator_it_used(cli):
+    # --solver picks the integrator; the JSON says which one ran.  Both agree on a short coupled run
+    # (2 s from rest, free whirl before the first impact) to the CVODES default's accuracy, 1e-4.
+    from toolbox.radau import compiler_available
+    if not compiler_available():
+        pytest.skip("no C compiler")
+    outs = {}
+    for solver in ("cvodes", "radau"):
+        code, out, err = cli("simulate", "--coupling", "two-way", "--duration", "2", "--solver", solver,
+                             "--json", "--no-progress")
+        assert code == 0, err
+        outs[solver] = json.loads(out)
+        assert outs[solver]["solver"] == solver
+    assert outs["radau"]["mean_bit_speed"] == pytest.approx(outs["cvodes"]["mean_bit_speed"], rel=1e-4)
+    code, out, err = cli("simulate", "--coupling", "none", "--duration", "2", "--json", "--no-progress")
+    assert code == 0 and json.loads(out)["solver"] == "cvodes"

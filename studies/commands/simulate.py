@@ -23,6 +23,10 @@ def register(sub) -> None:
     p.add_argument("--window", type=finite_float, metavar="S",
                    help="length [s] of the analysis window at the end of the run (default: last 30 %%)")
     p.add_argument("--dt", type=finite_float, default=1e-3, metavar="S", help="output step [s] (1e-3)")
+    p.add_argument("--solver", choices=("auto", "radau", "cvodes"), default="auto",
+                   help="integrator: auto (default) takes Radau IIA for the coupled plant when a C compiler is found, "
+                        "CVODES otherwise; pulse-resolved runs use CVODES unless radau is named "
+                        "(docs/simulation-speed.md)")
     p.add_argument("--stick-threshold", type=finite_float, default=0.1, metavar="RAD_PER_S",
                    help="bit speed below which the bit counts as stuck [rad/s] (0.1)")
     p.add_argument("--out", metavar="FILE", help="save the trajectory and its metrics (FILE.npz + FILE.json, see "
@@ -81,9 +85,11 @@ def run(args) -> int:
     model = build_model(config, oscillator_tool=tool)
     if oscillator == "pulses":
         from toolbox.pulse_simulation import PulseSimulator
-        simulator = PulseSimulator(model, tool=tool, dt=args.dt)
+        solver = getattr(args, "solver", "auto")
+        simulator = PulseSimulator(model, tool=tool, dt=args.dt, solver="cvodes" if solver == "auto" else solver,
+                                   jit=True if solver == "radau" else False)
     else:
-        simulator = Simulator(model, dt=args.dt)
+        simulator = Simulator(model, dt=args.dt, solver=getattr(args, "solver", "auto"))
     result = simulator.run(params, args.duration, metadata={"preset": args.preset},
                            progress=not getattr(args, "no_progress", False))
     wall = time.perf_counter() - start
@@ -99,6 +105,7 @@ def run(args) -> int:
     summary = {key: metrics.get(key) for key in METRIC_KEYS}
     summary.update({k: v for k, v in metrics.items() if k not in summary})
     summary["wall_time_s"] = wall
+    summary["solver"] = result.stats["solver"]
     if flow_lps is not None:
         summary["flow_lps"] = float(flow_lps)
     if oscillator == "pulses" and flow_lps:
