@@ -460,9 +460,7 @@ class RadauIntegrator:
                 s = np.asarray(self._interval(s, U[k], p)).ravel()
                 if not np.all(np.isfinite(s[:nx])):
                     raise RadauFailure("non-finite state", t0 + (k + 1) * self.dt - s[-1], s[:nx].copy())
-            X[k] = s[:nx]
-            s = s.copy()
-            s[-1] = self.dt
+            X[k] = s[:nx]     # the next call resets the interval clock
             k += 1
         self._h_hint = float(s[4 * nx + 1])
         return X, {"nsteps": int(s[4 * nx + 2]), "netfails": int(s[4 * nx + 3])}

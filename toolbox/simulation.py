@@ -238,8 +238,8 @@ class Simulator:
         and the model is small (:data:`RADAU_AUTO_LIMITS`: the seed-001 plant with a rigid or a
         separate bit, any top drive), else ``cvodes``.
         ``radau``: adaptive 3-stage Radau IIA, L-stable, compiled to C from the model
-        (:mod:`toolbox.radau`); on the coupled plant 3-6 times faster than CVODES at the same
-        accuracy (``stickslip bench simulate``).
+        (:mod:`toolbox.radau`); where the BHA touches the wall, 2.7-3.8 times faster than CVODES
+        at matched accuracy (docs/simulation-speed.md, ``stickslip bench simulate``).
         ``cvodes``/``idas``: SUNDIALS variable-step BDF.
         ``rk4``: classical fixed-step Runge-Kutta, ``substeps`` steps per output step, unrolled
         and accumulated with ``mapaccum`` (JIT-compiled with ``jit=True``).  Only for
@@ -258,8 +258,8 @@ class Simulator:
     jit : bool, optional
         Compile with the system C compiler (needs gcc): the right-hand side and its Jacobian for
         cvodes (~0.2 s once per simulator), the accumulated steps for rk4 (~1 s).  Default: on for
-        radau (compiled once per model and machine, then loaded from a disk cache), off otherwise.  `stickslip bench simulate`
-        measures what it gains.
+        radau (compiled once per model and machine, then loaded from a disk cache), off otherwise.
+        `stickslip bench simulate` measures what it gains.
     substeps : int
         RK4 steps per output step (``rk4`` only).
     allow_stepping_over_pulses : bool
@@ -420,8 +420,6 @@ class Simulator:
         boundaries = np.append(changes, n_steps)
         bar = _progress_bar(n_steps * self.dt, model.name) if progress else None
         while k < n_steps:
-            next_change = int(boundaries[np.searchsorted(boundaries, k, side="right")])
-            m = min(self.steps_per_chunk, n_steps - k, next_change - k)
             if self._radau is not None:
                 # One-step method: nothing to restart where the input jumps, so whole chunks.
                 m = min(self.steps_per_chunk, n_steps - k)
@@ -432,6 +430,8 @@ class Simulator:
                 if bar is not None:
                     bar.update(m * self.dt)
                 continue
+            next_change = int(boundaries[np.searchsorted(boundaries, k, side="right")])
+            m = min(self.steps_per_chunk, n_steps - k, next_change - k)
             integrator = self._integrator if m == self.steps_per_chunk else self._partial(m)
             try:
                 res = integrator(x0=X[k], u=U[k:k + m].T, p=pvec)
