@@ -33,7 +33,8 @@ def _variants():
     tool = seed000()
 
     def base(jit):
-        return Simulator(build_model(ModelConfig(coupling="one-way")), jit=jit or None)  # None: the solver's default (radau compiles)
+        # jit=None: the solver's default (Radau always compiles; False would run it in the VM)
+        return Simulator(build_model(ModelConfig(coupling="one-way")), jit=jit or None)
 
     def pulses(jit):
         m = build_model(ModelConfig(coupling="one-way", bit_dof=True, oscillator="pulses"), oscillator_tool=tool)
