@@ -266,6 +266,19 @@ def test_make_step_matches_run(torsion):
     np.testing.assert_allclose(x, res.states[-1], rtol=1e-6, atol=1e-10)
 
 
+@pytest.mark.skipif(not __import__("shutil").which("gcc"), reason="needs a C compiler")
+def test_cvodes_jit_same_answer_and_clean_working_directory(one_way, tmp_path, monkeypatch):
+    # JIT only compiles the same expressions: the answer must agree to round-off and the
+    # integrator's path, bound 1e-9 relative (CVODES at rtol 1e-7 takes the same steps up to
+    # round-off).  CasADi's integrator JIT once left a jit_tmp*.c in the working directory on
+    # every run; the working directory must stay empty.
+    monkeypatch.chdir(tmp_path)
+    plain = Simulator(one_way, dt=1e-3, solver="cvodes").run(PARAMS, 0.2)
+    compiled = Simulator(one_way, dt=1e-3, solver="cvodes", jit=True).run(PARAMS, 0.2)
+    np.testing.assert_allclose(compiled.states, plain.states, rtol=1e-9, atol=1e-12)
+    assert list(tmp_path.iterdir()) == []
+
+
 @pytest.mark.parametrize("duration", [0.0, -1.0, math.nan, math.inf])
 def test_bad_duration(torsion, duration):
     with pytest.raises(ValueError, match="duration"):

@@ -59,11 +59,12 @@ MAX_RESULT_BYTES = 4 * 2**30
 def jit_options() -> dict:
     """CasADi options that JIT-compile a Function with the system C compiler.
 
-    The compiler's scratch files go to the system temporary directory, not the working one.
+    The shell compiler's scratch files go to the system temporary directory and are removed.
+    No ``directory`` is given: on an integrator, CasADi 3.8 writes the right-hand side's C file
+    to the working directory but removes it from ``directory``, leaving a ``jit_tmp*.c`` behind
+    on every run (tests/test_simulation.py checks the working directory stays clean).
     """
-    import tempfile
-    return {"jit": True, "compiler": "shell",
-            "jit_options": {"flags": ["-O2"], "directory": tempfile.gettempdir() + "/"}}
+    return {"jit": True, "compiler": "shell", "jit_options": {"flags": ["-O2"]}}
 
 
 class IntegrationError(RuntimeError):
