@@ -47,9 +47,7 @@ from __future__ import annotations
 import dataclasses
 import json
 import math
-import os
 import resource
-import tempfile
 import threading
 import time
 from dataclasses import dataclass, field
@@ -314,29 +312,20 @@ class SizingRun:
 
 
 _SIMULATORS: dict = {}   # per process: scale -> (model, JIT-compiled PulseSimulator), a few entries
-_JIT_LOCK = threading.Lock()   # the working directory is per process: one compilation at a time (Dask threads)
+_JIT_LOCK = threading.Lock()   # one compilation at a time per process (Dask threads share the cache)
 
 
 def _jit_simulator(model, tool, dt: float, scale: float):
-    """A JIT-compiled PulseSimulator for ``model`` (cached per scale in this process), or None.
-
-    CasADi writes its C source into the working directory: it is compiled in a temporary one.
-    """
+    """A JIT-compiled PulseSimulator for ``model`` (cached per scale in this process), or None."""
     hit = _SIMULATORS.get((scale, dt))
     if hit is not None and hit[0].state_names == model.state_names:
         return hit[1]
     from toolbox.pulse_simulation import PulseSimulator
     with _JIT_LOCK:
-        cwd = os.getcwd()
-        sim = None
-        with tempfile.TemporaryDirectory(prefix="stickslip-jit-") as tmp:
-            try:
-                os.chdir(tmp)
-                sim = PulseSimulator(model, tool=tool, dt=dt, jit=True)
-            except Exception:  # noqa: BLE001 - no C compiler: the caller keeps the virtual machine
-                sim = None
-            finally:
-                os.chdir(cwd)
+        try:
+            sim = PulseSimulator(model, tool=tool, dt=dt, jit=True)
+        except Exception:  # noqa: BLE001 - no C compiler: the caller keeps the virtual machine
+            sim = None
         if sim is not None:
             if len(_SIMULATORS) >= 4:
                 _SIMULATORS.pop(next(iter(_SIMULATORS)))
