@@ -59,7 +59,7 @@ def test_one_step_is_the_radau_iia_stability_function():
     step = radau_step_function(model, rtol=1e-12, atol=1e-14, newton_iterations=3)
     for z in (-0.1, -1.0, -10.0, -1e4):
         R = (1 + 2 * z / 5 + z**2 / 20) / (1 - 3 * z / 5 + 3 * z**2 / 20 - z**3 / 60)
-        x1 = float(step(1.0, np.zeros(3), 0.0, z, 1.0)[0])
+        x1 = float(step(1.0, np.zeros(3), 0.0, z, 1.0, 1.0)[0])
         assert abs(x1 - R) < 1e-12 * max(1.0, abs(R)), z
 
 
@@ -70,7 +70,7 @@ def test_one_step_has_order_five():
     step = radau_step_function(_oscillator(omega, zeta), rtol=1e-12, atol=1e-14, newton_iterations=3)
     errs = []
     for h in (0.04, 0.02, 0.01):
-        x1 = float(step([1.0, 0.0], np.zeros(6), 0.0, 0.0, h)[0][0])
+        x1 = float(step([1.0, 0.0], np.zeros(6), 0.0, 0.0, h, 1.0)[0][0])
         errs.append(abs(x1 - _oscillator_exact(h, omega, zeta)))
     ratios = [errs[0] / errs[1], errs[1] / errs[2]]
     assert all(50 < r < 80 for r in ratios), ratios
@@ -80,13 +80,13 @@ def test_steps_are_l_stable():
     # y' = lambda y with h lambda = -1e8: an L-stable method damps to ~0 in one step (R(inf) = 0);
     # a lightly damped oscillator at h omega = 5 (the contact's radial mode, zeta 2.6e-4) does not grow.
     stiff = radau_step_function(_ode(lambda x, u, p: -1e6 * x, 1), 1e-6, 1e-10)
-    assert abs(float(stiff(1.0, np.zeros(3), 0.0, 0.0, 100.0)[0])) < 1e-6
+    assert abs(float(stiff(1.0, np.zeros(3), 0.0, 0.0, 100.0, 1.0)[0])) < 1e-6
     omega, zeta = 1049.0, 2.6e-4
     step = radau_step_function(_oscillator(omega, zeta), 1e-6, 1e-10)
     x = np.array([1.0, 0.0])
     energy0 = 0.5 * (omega**2 * x[0] ** 2 + x[1] ** 2)
     for _ in range(200):
-        x = np.asarray(step(x, np.zeros(6), 0.0, 0.0, 5.0 / omega)[0]).ravel()
+        x = np.asarray(step(x, np.zeros(6), 0.0, 0.0, 5.0 / omega, 1.0)[0]).ravel()
     assert 0.5 * (omega**2 * x[0] ** 2 + x[1] ** 2) <= energy0
 
 
@@ -109,10 +109,70 @@ def test_stage_solution_matches_an_independent_solve_of_the_collocation_equation
 
     z_ref = fsolve(residual, np.zeros(3 * n), xtol=1e-14)
     step = radau_step_function(model, 1e-7, 1e-10, newton_iterations=10)
-    x1, z, err, newton = step(x0, np.zeros(3 * n), u, pvec, h)
+    x1, z, err, newton, iterations, _, _ = step(x0, np.zeros(3 * n), u, pvec, h, 1.0)
     scale = 1e-10 + 1e-7 * np.abs(x0)
     assert np.max(np.abs(np.asarray(x1).ravel() - (x0 + z_ref.reshape(3, n)[2])) / scale) < 1e-3
     assert float(newton) < 1e-3 and np.isfinite(float(err))
+
+
+def test_newton_stops_when_converged_and_keeps_going_while_it_has_not():
+    # Linear problem: simplified Newton with the exact Jacobian solves the stage equations in one
+    # iteration.  From a zero guess the first increment is large and faccon = 1 cannot certify
+    # it: a second iteration, at round-off, stops the step.  From the solution as the guess the
+    # first increment is at round-off already: one iteration.  Same answer to round-off.
+    model = _oscillator(10.0, 0.05)
+    step = radau_step_function(model, 1e-6, 1e-9, newton_iterations=7)
+    x0, h = [1.0, 0.0], 0.02
+    x_a, z_a, _, newton_a, iterations_a, _, _ = step(x0, np.zeros(6), 0.0, 0.0, h, 1.0)
+    x_b, _, _, _, iterations_b, _, _ = step(x0, z_a, 0.0, 0.0, h, 1.0)
+    assert int(iterations_a) == 2 and int(iterations_b) == 1
+    assert float(newton_a) <= radau.newton_tolerance(1e-6)
+    np.testing.assert_allclose(np.asarray(x_a).ravel(), np.asarray(x_b).ravel(), rtol=1e-13, atol=1e-15)
+    # Nonlinear and stiff (the rolling-contact plant): more iterations are needed from a zero
+    # guess, and a cap of 1 leaves the step unconverged, which the integrator rejects.
+    plant = build_model(ModelConfig(coupling="two-way"))
+    params = seed001()
+    pvec, u = plant.parameter_vector(params), np.asarray(plant.default_input(params.as_dict()), float).ravel()
+    x = plant.rest_state() + 1e-3
+    full = radau_step_function(plant, 1e-7, 1e-10, newton_iterations=7)
+    one = radau_step_function(plant, 1e-7, 1e-10, newton_iterations=1)
+    res_full = full(x, np.zeros(3 * plant.nx), u, pvec, 1e-4, 1.0)
+    res_one = one(x, np.zeros(3 * plant.nx), u, pvec, 1e-4, 1.0)
+    assert 2 <= int(res_full[4]) <= 7 and float(res_full[3]) <= radau.newton_tolerance(1e-7)
+    assert int(res_one[4]) == 1 and float(res_one[3]) > radau.newton_tolerance(1e-7)
+    assert float(res_one[6]) <= 0.5        # the step reduction proposed for the retry
+
+
+@needs_compiler
+def test_integrator_reports_newton_iterations_between_one_and_the_cap_per_attempt():
+    model = _oscillator(10.0, 0.05)
+    _, stats = RadauIntegrator(model, 1e-2, rtol=1e-7, atol=1e-10).integrate([1.0, 0.0], np.zeros((100, 1)), [0.0])
+    attempts = stats["nsteps"] + stats["netfails"]
+    assert attempts <= stats["nniters"] <= 7 * attempts
+
+
+def test_input_only_terms_are_hoisted_without_changing_the_answer():
+    # The right-hand side's and the Jacobian's parts that depend on (u, p) alone are computed once
+    # per interval (extract_parametric).  On the pulse-resolved plant, where they are the impact
+    # law's flow terms, the split expressions must equal the model's at random states, flows and
+    # parameters, to round-off (1e-12 relative to the largest entry).
+    from toolbox.oscillator import seed000
+    tool = seed000()
+    model = build_model(ModelConfig(coupling="one-way", bit_dof=True, oscillator="pulses"), oscillator_tool=tool)
+    rhs, jac, q, q_of_up = radau._parametric_split(model)
+    assert q.shape[0] > 0
+    split = ca.Function("split", [model.x, model.u, model.p], ca.substitute([rhs, jac], [q], [q_of_up]))
+    whole = ca.Function("whole", [model.x, model.u, model.p], [model.rhs, ca.jacobian(model.rhs, model.x)])
+    rng = np.random.default_rng(3)
+    pvec = model.parameter_vector(seed001())
+    for _ in range(5):
+        x = model.rest_state() + rng.normal(0.0, 0.01, model.nx)
+        x[model.state_index("oscillator_phase")] = rng.uniform(0.0, 3.0)
+        u = np.asarray(model.default_input(seed001().as_dict()), float).ravel()
+        u[model.input_index("flow")] = rng.uniform(0.01, 0.04)
+        for a, b in zip(split(x, u, pvec), whole(x, u, pvec)):
+            a, b = np.asarray(a), np.asarray(b)
+            assert np.max(np.abs(a - b)) <= 1e-12 * max(np.max(np.abs(b)), 1.0)
 
 
 @needs_compiler

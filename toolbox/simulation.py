@@ -518,7 +518,8 @@ class Simulator:
         Y = np.empty((n, self.model.ny))
         full = n - n % block
         for k in range(0, full, block):
-            Y[k:k + block] = np.asarray(mapped(X[k:k + block].T, U[k:k + block].T, pvec)).T
+            # Flat row-major (block, n) blocks are the column-major (n, block) inputs CasADi wants.
+            Y[k:k + block] = mapped(X[k:k + block].ravel(), U[k:k + block].ravel(), pvec)[0].reshape(block, -1)
         if full < n:
             Y[full:] = np.asarray(f(X[full:].T, U[full:].T, pvec[:, None])).reshape(self.model.ny, -1).T
         return Y
@@ -530,7 +531,9 @@ class Simulator:
         if "_output_map_fn" not in self.__dict__:
             from .radau import compiled
             f = self.model.output_function()
-            self._output_map_fn = compiled(f.map(f"{f.name()}_map", "serial", self.OUTPUT_BLOCK, [2], []))
+            from .buffered import BufferedFunction
+            self._output_map_fn = BufferedFunction(
+                compiled(f.map(f"{f.name()}_map", "serial", self.OUTPUT_BLOCK, [2], [])))
         return self._output_map_fn
 
 

@@ -1,0 +1,60 @@
+"""Calling a CasADi Function from Python without converting its arguments and results.
+
+A plain call ``fn(a, b)`` converts each numpy argument to a CasADi DM and each result back
+through a Python list: 50-150 us per call on the machines measured (docs/simulation-speed.md),
+which a loop calling a compiled integrator thousands of times pays on every call.
+``Function.buffer()`` binds numpy arrays to the inputs and outputs instead; a call then costs
+about 1 us.
+"""
+
+from __future__ import annotations
+
+import casadi as ca
+import numpy as np
+
+__all__ = ["BufferedFunction"]
+
+
+class BufferedFunction:
+    """``fn`` evaluated in place on preallocated arrays.
+
+    Parameters
+    ----------
+    fn : casadi.Function
+        Every input and output must be dense.
+
+    Attributes
+    ----------
+    inputs, outputs : list of ndarray
+        One flat array per input and output, of length ``nnz``, in CasADi's column-major order
+        (an (n, m) input is ``M.ravel(order="F")``).  Calling writes the arguments into
+        ``inputs`` and the results into ``outputs``, which are overwritten by the next call.
+    """
+
+    def __init__(self, fn: ca.Function):
+        for kind, n, sparsity in (("input", fn.n_in(), fn.sparsity_in), ("output", fn.n_out(), fn.sparsity_out)):
+            for i in range(n):
+                if not sparsity(i).is_dense():
+                    raise ValueError(f"{fn.name()}: {kind} {i} is sparse; BufferedFunction needs dense ones")
+        self.fn = fn
+        self._buffer, self._evaluate = fn.buffer()
+        # At least one element, so that every memoryview has a valid address.
+        self.inputs = [np.zeros(max(fn.nnz_in(i), 1)) for i in range(fn.n_in())]
+        self.outputs = [np.zeros(max(fn.nnz_out(i), 1)) for i in range(fn.n_out())]
+        for i, array in enumerate(self.inputs):
+            self._buffer.set_arg(i, memoryview(array))
+        for i, array in enumerate(self.outputs):
+            self._buffer.set_res(i, memoryview(array))
+        self.inputs = [a[:fn.nnz_in(i)] for i, a in enumerate(self.inputs)]
+        self.outputs = [a[:fn.nnz_out(i)] for i, a in enumerate(self.outputs)]
+
+    def __call__(self, *args) -> list[np.ndarray]:
+        """Evaluate with ``args`` (flat, column-major, or scalars); returns ``outputs`` (not copies)."""
+        if len(args) != len(self.inputs):
+            raise ValueError(f"{self.fn.name()} takes {len(self.inputs)} arguments, got {len(args)}")
+        for target, value in zip(self.inputs, args):
+            target[:] = value
+        self._evaluate()
+        if self._buffer.ret() != 0:
+            raise RuntimeError(f"evaluating {self.fn.name()} failed (status {self._buffer.ret()})")
+        return self.outputs
