@@ -4,7 +4,8 @@ Measured side by side in one run (the machine is shared; compare the rows with e
 
 * ``no oscillator``: the foundation's one-way case (220 kN @ 12.57 rad/s, rigid bit), the floor;
 * ``pulses``: the pulse-resolved plant (bit below the tool, each impact resolved) with
-  :class:`toolbox.pulse_simulation.PulseSimulator` (funnel method), without and with JIT;
+  :class:`toolbox.pulse_simulation.PulseSimulator` (funnel method): CVODES without and with JIT,
+  and Radau IIA (compiled; PulseSimulator's default where a C compiler is found);
 * ``averaged``: the averaged model (``oscillator="averaged"``, rigid bit: the slow model for
   control), without and with JIT;
 * the same two on the torsional plant alone (coupling none), the setting of a torsional MPC.
@@ -36,25 +37,30 @@ def _variants():
         # jit=None: the solver's default (Radau always compiles; False would run it in the VM)
         return Simulator(build_model(ModelConfig(coupling="one-way")), jit=jit or None)
 
-    def pulses(jit):
+    def pulses(jit, solver="cvodes"):
         m = build_model(ModelConfig(coupling="one-way", bit_dof=True, oscillator="pulses"), oscillator_tool=tool)
-        return PulseSimulator(m, tool=tool, jit=jit)
+        return PulseSimulator(m, tool=tool, solver=solver, jit=jit)
+
+    def pulses_radau(_jit):
+        return pulses(True, "radau")
 
     def averaged(jit):
         m = build_model(ModelConfig(coupling="one-way", oscillator="averaged"), oscillator_tool=tool)
         return Simulator(m, jit=jit or None)
 
     def torsional_pulses(jit):
+        # jit=None: PulseSimulator's default (Radau, compiled, where a compiler is found)
         m = build_model(ModelConfig(coupling="none", bit_dof=True, oscillator="pulses"), oscillator_tool=tool)
-        return PulseSimulator(m, tool=tool, jit=jit)
+        return PulseSimulator(m, tool=tool, jit=jit or None)
 
     def torsional_averaged(jit):
         return Simulator(build_model(ModelConfig(coupling="none", oscillator="averaged"), oscillator_tool=tool),
                          jit=jit)
 
     return [("no oscillator (foundation, rigid bit)", base, False),
-            ("pulses (funnel)", pulses, False),
-            ("pulses (funnel) + JIT", pulses, True),
+            ("pulses (funnel), CVODES", pulses, False),
+            ("pulses (funnel), CVODES + JIT", pulses, True),
+            ("pulses (funnel), Radau (default)", pulses_radau, True),
             ("averaged model (rigid bit)", averaged, False),
             ("averaged model (rigid bit) + JIT", averaged, True),
             ("torsional only: pulses (funnel)", torsional_pulses, False),

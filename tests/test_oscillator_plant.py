@@ -54,21 +54,25 @@ def test_impulse_per_half_cycle_equals_the_signed_impulses(law, flow_lps):
     assert r["oscillator_phase"][-1] == pytest.approx(2.0 * cycle.frequency, rel=1e-9)
 
 
-def test_plain_simulator_steps_over_the_pulses_and_pulse_simulator_does_not(torsional_pulses):
+# "auto" is Radau where a C compiler is found; CVODES is the fall-back without one: both must
+# resolve the pulses.
+@pytest.mark.parametrize("solver", ["auto", "cvodes"])
+def test_plain_simulator_steps_over_the_pulses_and_pulse_simulator_does_not(torsional_pulses, solver):
     model = _with_impulse_state(torsional_pulses)
     params = seed001().replace(flow_rate=0.030)
     expected = sum(abs(h) for h in seed000().cycle(0.030).impulses[:2])
     plain = _half_cycle_impulses(Simulator(model, allow_stepping_over_pulses=True).run(params, 1.0))
     assert np.min(np.abs(plain)) < 0.5 * expected        # whole pulses missed
     for method in ("funnel", "cap"):
-        d = _half_cycle_impulses(PulseSimulator(model, method=method).run(params, 1.0))
+        d = _half_cycle_impulses(PulseSimulator(model, method=method, solver=solver).run(params, 1.0))
         assert np.allclose(np.abs(d), expected, rtol=1e-4), method
 
 
-def test_funnel_and_cap_agree(torsional_pulses):
+@pytest.mark.parametrize("solver", ["auto", "cvodes"])
+def test_funnel_and_cap_agree(torsional_pulses, solver):
     params = seed001().replace(flow_rate=0.025)
-    a = PulseSimulator(torsional_pulses, method="funnel").run(params, 1.0)
-    b = PulseSimulator(torsional_pulses, method="cap").run(params, 1.0)
+    a = PulseSimulator(torsional_pulses, method="funnel", solver=solver).run(params, 1.0)
+    b = PulseSimulator(torsional_pulses, method="cap", solver=solver).run(params, 1.0)
     assert a.state_names == b.state_names == torsional_pulses.state_names
     assert np.max(np.abs(a["bit_speed"] - b["bit_speed"])) < 1e-3
     assert np.max(np.abs(a["bha_speed"] - b["bha_speed"])) < 1e-5

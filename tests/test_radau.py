@@ -213,9 +213,14 @@ def test_solver_choice():
     expected = "radau" if radau.compiler_available() else "cvodes"
     assert Simulator(coupled).solver == expected
     assert Simulator(coupled, solver="cvodes").solver == "cvodes"
+    assert Simulator(coupled, jit=False).solver == "cvodes"     # no compiling asked: no Radau
     pulses = build_model(ModelConfig(coupling="one-way", bit_dof=True, oscillator="pulses"))
     with pytest.raises(ValueError, match="PulseSimulator"):
         Simulator(pulses, solver="radau", allow_stepping_over_pulses=True)
+    assert Simulator(pulses, allow_stepping_over_pulses=True).solver == "cvodes"
+    from toolbox.pulse_simulation import PulseSimulator
+    assert PulseSimulator(pulses).solver == expected
+    assert PulseSimulator(pulses, jit=False).solver == "cvodes"
 
 
 @needs_compiler

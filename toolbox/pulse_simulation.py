@@ -39,13 +39,16 @@ class PulseSimulator(Simulator):
         ``max_step_size = max_step_fraction`` x the narrowest pulse width, everywhere: simple,
         robust, and 2-3 times slower; the tests use it as the reference.
 
-    Other arguments as :class:`Simulator`; ``tool`` is the model's oscillator (default seed000()).
+    The funnel serves any error-controlled integrator: ``solver="auto"`` (default) takes Radau
+    IIA where it can be compiled (as :class:`Simulator` does for the coupled plant), CVODES
+    otherwise.  Other arguments as :class:`Simulator`; ``tool`` is the model's oscillator
+    (default seed000()).
     """
 
     _resolves_pulses = True
 
-    def __init__(self, model, tool=None, dt: float = 1e-3, solver: str = "cvodes", rtol: float = 1e-7,
-                 atol: float = 1e-10, chunk: float = 10.0, max_steps: int = 5_000_000, jit: bool = False,
+    def __init__(self, model, tool=None, dt: float = 1e-3, solver: str = "auto", rtol: float = 1e-7,
+                 atol: float = 1e-10, chunk: float = 10.0, max_steps: int = 5_000_000, jit: bool | None = None,
                  method: str = "funnel", funnel_gain: float = 1000.0, max_step_fraction: float = 0.5,
                  cap_flow_range: tuple = (0.015, 0.035)):
         if "oscillator_phase" not in model.state_names:
@@ -68,6 +71,11 @@ class PulseSimulator(Simulator):
             lo, hi = cap_flow_range
             widths = [min(float(w) for w in tool.train_terms(q)["widths"]) for q in np.linspace(lo, hi, 9)]
             self.max_step = self.max_step_fraction * min(widths)
+            if self.solver == "radau":
+                from .radau import RadauIntegrator
+                self._radau = RadauIntegrator(sim_model, self.dt, rtol=self.rtol, atol=self.atol,
+                                              max_step=self.max_step, jit=self.jit)
+                return
             self._opts = dict(self._opts, max_step_size=self.max_step)
             dae = {"x": sim_model.x, "u": sim_model.u, "p": sim_model.p, "ode": sim_model.rhs}
             grid = self.dt * np.arange(1, self.steps_per_chunk + 1)

@@ -44,12 +44,18 @@ RADAU_AUTO_LIMITS = {"states": 12, "rhs_operations": 1000}
 
 
 def default_solver(model: SymbolicModel) -> str:
-    """``"radau"`` for a small model with the lateral BHA (stiff contact, lightly damped radial mode)
-    when a C compiler is available (:data:`RADAU_AUTO_LIMITS`), ``"cvodes"`` otherwise."""
+    """``"radau"`` for a small model (:data:`RADAU_AUTO_LIMITS`) with the lateral BHA (stiff contact,
+    lightly damped radial mode) or with pulse-resolved oscillator impacts, when a C compiler is
+    available; ``"cvodes"`` otherwise.
+
+    On the pulse-resolved plant Radau is 2.1 times (torsion alone) and 2.3 times (one-way) faster
+    than CVODES + JIT and 5-6 times closer to the capped-step reference (docs/simulation-speed.md).
+    """
     from .radau import compiler_available
     small = (model.nx <= RADAU_AUTO_LIMITS["states"]
              and model.ode_function().n_instructions() <= RADAU_AUTO_LIMITS["rhs_operations"])
-    return "radau" if model.config.lateral and small and compiler_available() else "cvodes"
+    stiff_or_pulsed = model.config.lateral or model.config.oscillator == "pulses"
+    return "radau" if stiff_or_pulsed and small and compiler_available() else "cvodes"
 
 
 #: Largest result (states, outputs, inputs and their working copies) a run may allocate [bytes].
@@ -235,9 +241,11 @@ class Simulator:
     dt : float
         Output step [s]; inputs are held constant over each step.
     solver : {"auto", "cvodes", "idas", "rk4", "radau"}
-        ``auto`` (default): ``radau`` for models with the lateral BHA when a C compiler is found
-        and the model is small (:data:`RADAU_AUTO_LIMITS`: the seed-001 plant with a rigid or a
-        separate bit, any top drive), else ``cvodes``.
+        ``auto`` (default): ``radau`` for models with the lateral BHA, and under
+        :class:`~toolbox.pulse_simulation.PulseSimulator` for pulse-resolved ones, when a C
+        compiler is found, ``jit`` is not False and the model is small
+        (:data:`RADAU_AUTO_LIMITS`: the seed-001 plant with a rigid or a separate bit, any top
+        drive, with or without the pulse-resolved tool), else ``cvodes``.
         ``radau``: adaptive 3-stage Radau IIA, L-stable, compiled to C from the model
         (:mod:`toolbox.radau`); where the BHA touches the wall, 2.7-3.8 times faster than CVODES
         at matched accuracy (docs/simulation-speed.md, ``stickslip bench simulate``).
@@ -280,7 +288,11 @@ class Simulator:
             raise ValueError(f"solver = {solver!r}: must be one of {', '.join(SOLVERS)}")
         requested = solver
         if solver == "auto":
-            solver = "cvodes" if self._resolves_pulses else default_solver(model)
+            # Radau only where it is compiled (jit=False asks for no compiler) and, on a pulse-resolved
+            # model, only under PulseSimulator (a plain Simulator steps over the pulses either way).
+            pulsed = "oscillator_phase" in model.state_names
+            usable = jit is not False and (self._resolves_pulses or not pulsed)
+            solver = default_solver(model) if usable else "cvodes"
         if rtol is None:
             rtol = DEFAULT_RTOL[solver]
         if jit is None:

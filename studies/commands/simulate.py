@@ -86,8 +86,7 @@ def run(args) -> int:
     if oscillator == "pulses":
         from toolbox.pulse_simulation import PulseSimulator
         solver = getattr(args, "solver", "auto")
-        simulator = PulseSimulator(model, tool=tool, dt=args.dt, solver="cvodes" if solver == "auto" else solver,
-                                   jit=True if solver == "radau" else False)
+        simulator = PulseSimulator(model, tool=tool, dt=args.dt, solver=solver)
     else:
         simulator = Simulator(model, dt=args.dt, solver=getattr(args, "solver", "auto"))
     result = simulator.run(params, args.duration, metadata={"preset": args.preset},
