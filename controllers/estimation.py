@@ -34,6 +34,7 @@ import casadi as ca
 import numpy as np
 from scipy.stats import chi2
 
+from toolbox.buffered import BufferedFunction
 from toolbox.closed_loop import ClosedLoopResult
 from toolbox.model import ModelConfig, SymbolicModel, build_model
 
@@ -255,28 +256,6 @@ def _ekf_function(em: EstimatorModel, integrate_bit_speed: bool = False) -> ca.F
     return fun
 
 
-class _Buffered:
-    """A CasADi Function called through its buffer interface: numpy arrays in, numpy arrays out.
-
-    ``fun(...)`` from Python converts every argument (about 45 us for the EKF cycle); writing into
-    preallocated arrays that the Function reads through ``Function.buffer()`` costs about 8 us.
-    """
-
-    def __init__(self, fun: ca.Function):
-        self.fun = fun
-        self.args = [np.zeros(fun.nnz_in(i)) for i in range(fun.n_in())]
-        self.res = [np.zeros(fun.nnz_out(i)) for i in range(fun.n_out())]
-        self._buffer, self._trigger = fun.buffer()
-        for i, a in enumerate(self.args):
-            self._buffer.set_arg(i, memoryview(a))
-        for i, r in enumerate(self.res):
-            self._buffer.set_res(i, memoryview(r))
-
-    def __call__(self) -> list[np.ndarray]:
-        self._trigger()
-        return self.res
-
-
 # ------------------------------------------------------------------------------------------------
 # EKF
 # ------------------------------------------------------------------------------------------------
@@ -417,7 +396,7 @@ class EKF(Estimator):
         self.threshold = float(chi2.ppf(self.gate_probability, 2))
         self.threshold_telemetry = float(chi2.ppf(self.gate_probability, 1))
         # The cycle Functions, called through buffers; p, Q, R are written once.
-        self._fun = _Buffered(_ekf_function(em))
+        self._fun = BufferedFunction(_ekf_function(em))
         self._fun_w = None
         self._constants(self._fun, self.Q)
         # Initial mean and covariance: the rest state, rock factor 1.
@@ -450,10 +429,10 @@ class EKF(Estimator):
         self.telemetry_log: list[dict] = []
         self.history = {"t": [], "mean": [], "covariance": []}
 
-    def _constants(self, fun: _Buffered, Q: np.ndarray) -> None:
-        fun.args[3][:] = self.p
-        fun.args[4][:] = Q.ravel(order="F")
-        fun.args[5][:] = self.R.ravel(order="F")
+    def _constants(self, fun: BufferedFunction, Q: np.ndarray) -> None:
+        fun.inputs[3][:] = self.p
+        fun.inputs[4][:] = Q.ravel(order="F")
+        fun.inputs[5][:] = self.R.ravel(order="F")
 
     def _initial_std(self, name: str) -> float:
         if name in self.initial_std:
@@ -493,18 +472,18 @@ class EKF(Estimator):
         return np.diag(np.asarray(q) * ts)
 
     # -- the cycle ----------------------------------------------------------------------------------
-    def _cycle(self, x, P, u, y, use, thr, inflate=1.0, fun: _Buffered | None = None):
+    def _cycle(self, x, P, u, y, use, thr, inflate=1.0, fun: BufferedFunction | None = None):
         """One predict + update through the buffered Function: ``(x+, P+, innovation, NIS, accepted)``."""
         fun = fun or self._fun
         n = len(x)
-        a = fun.args
+        a = fun.inputs
         a[0][:n] = x
         a[0][n:] = (P * inflate).ravel(order="F") if inflate != 1.0 else P.ravel(order="F")
         a[1][0] = u
         a[2][:] = y
         a[6][0] = thr
         a[7][0] = use
-        out = fun()[0]
+        out = fun.evaluate()[0]
         i = n + n * n
         # Copies: the result buffer is overwritten by the next call.
         return out[:n].copy(), out[n:i].reshape(n, n, order="F").copy(), out[i:i + 2].copy(), float(out[i + 2]), \
@@ -604,7 +583,7 @@ class EKF(Estimator):
             self.counters["telemetry_out_of_buffer"] += 1
             return False
         if self._fun_w is None:
-            self._fun_w = _Buffered(_ekf_function(self.em, integrate_bit_speed=True))
+            self._fun_w = BufferedFunction(_ekf_function(self.em, integrate_bit_speed=True))
             Qw = np.zeros((self.n + 1, self.n + 1))
             Qw[:self.n, :self.n] = self.Q
             self._constants(self._fun_w, Qw)

@@ -22,6 +22,9 @@ import numpy as np
 __all__ = ["run", "format_report", "TARGET_S"]
 
 TARGET_S = 5.0
+#: The pulse-resolved run's wall time when the 5 s target was set (issue 10: "takes 7.6 s, against
+#: 5 s", on CVODES + JIT): the target as a speed-up over CVODES + JIT in the same run.
+TARGET_BASELINE_S = 7.6
 FLOW = 0.030
 DURATION = 100.0
 
@@ -101,11 +104,19 @@ def run(repeats: int = 3, duration: float = DURATION, progress: bool = False) ->
     pulse_times = [r["wall_time_s"] for r in rows if r["name"].startswith("pulses") and "wall_time_s" in r]
     floor = next((r["wall_time_s"] for r in rows if r["name"].startswith("no oscillator") and "wall_time_s" in r), None)
     best_pulse = min(pulse_times) if pulse_times else None
+    cvodes_jit = next((r["wall_time_s"] for r in rows if r["name"] == "pulses (funnel), CVODES + JIT"
+                       and "wall_time_s" in r), None)
+    speedup = None
+    if cvodes_jit is not None and best_pulse is not None:
+        asked = TARGET_BASELINE_S / TARGET_S
+        speedup = {"asked": asked, "measured": cvodes_jit / best_pulse, "met": bool(cvodes_jit / best_pulse >= asked),
+                   "baseline_s": TARGET_BASELINE_S}
     return {"case": "one-way, 220 kN @ 12.57 rad/s, oscillator seed000 at 30 L/s",
             "duration_s": duration, "repeats": repeats, "target_s": TARGET_S, "rows": rows,
             "best_pulse_resolved_s": best_pulse, "no_oscillator_s": floor,
             # the target is for 100 s of simulated time; a shorter or longer run is not judged against it
-            "meets_target": None if best_pulse is None or duration != DURATION else bool(best_pulse <= TARGET_S)}
+            "meets_target": None if best_pulse is None or duration != DURATION else bool(best_pulse <= TARGET_S),
+            "target_speedup": speedup}
 
 
 def format_report(report: dict) -> str:
@@ -126,4 +137,9 @@ def format_report(report: dict) -> str:
         lines.append(f"  pulse-resolved best {report['best_pulse_resolved_s']:.2f} s: {verdict} the "
                      f"{report['target_s']:g} s target; the same case without the oscillator takes "
                      f"{report.get('no_oscillator_s') or float('nan'):.2f} s on this machine")
+    t = report.get("target_speedup")
+    if t:
+        lines.append(f"  as a speed-up over CVODES + JIT in this run: {t['measured']:.2f}x (the target, "
+                     f"{t['baseline_s']:g} s -> {report['target_s']:g} s when set, asks {t['asked']:.2f}x): "
+                     f"{'met' if t['met'] else 'NOT met'}")
     return "\n".join(lines)

@@ -39,12 +39,17 @@ class BenchCase:
     wob: float
     surface_speed: float
     target_s: float | None
+    #: The wall time of CVODES when the target was set [s], on that day's machine: the target as a
+    #: speed-up over CVODES (the faster of with and without JIT) measured in the same run, which
+    #: cancels the machine's speed.
+    target_baseline_s: float | None = None
 
 
 BENCH_CASES = (
     BenchCase("torsional (220 kN @ 12.57 rad/s)", "none", 220e3, 12.57, 0.015),
     BenchCase("one-way, case 2 (220 kN @ 12.57 rad/s)", "one-way", 220e3, 12.57, None),
-    BenchCase("two-way, case 3 (220 kN @ 12.57 rad/s)", "two-way", 220e3, 12.57, 1.0),
+    # issue 10: "two-way case 3 takes 2.5 s per 100 s, against a goal of 1 s"
+    BenchCase("two-way, case 3 (220 kN @ 12.57 rad/s)", "two-way", 220e3, 12.57, 1.0, 2.5),
 )
 
 #: Case metrics compared against the reference (issue 10: within 1 % over 100 s).
@@ -143,6 +148,14 @@ def run(duration: float = 100.0, scipy_horizon: float = 10.0, repeats: int = 3, 
         entry["headline"] = ours["variant"]
         # the targets are for 100 s of simulated time
         entry["target_met"] = None if case.target_s is None or duration != 100.0 else bool(ours["wall_s"] <= case.target_s)
+        # Conservative: the faster of CVODES with and without JIT.
+        cvodes = min((r for r in entry["stickslip"] if r["variant"] in ("cvodes", "cvodes+jit")),
+                     key=lambda r: r["wall_s"], default=None)
+        if case.target_baseline_s is not None and cvodes is not None:
+            asked = case.target_baseline_s / case.target_s
+            got = cvodes["wall_s"] / ours["wall_s"]
+            entry["target_speedup"] = {"asked": asked, "measured": got, "met": bool(got >= asked),
+                                       "baseline_s": case.target_baseline_s}
         if scipy:
             runs = []
             for method, ladder in SCIPY_LADDER.items():
@@ -177,6 +190,11 @@ def format_report(report: dict) -> str:
         target = "" if e["target_s"] is None or e["target_met"] is None else \
             f"  (target <= {e['target_s']:g} s: {'met' if e['target_met'] else 'NOT met'} by {e['headline']})"
         lines.append(f"{e['case']}{target}")
+        if e.get("target_speedup"):
+            t = e["target_speedup"]
+            lines.append(f"  as a speed-up over the faster cvodes variant in this run: {t['measured']:.1f}x "
+                         f"(the target, {t['baseline_s']:g} s -> {e['target_s']:g} s when set, asks {t['asked']:.1f}x): "
+                         f"{'met' if t['met'] else 'NOT met'}")
         for r in e["stickslip"]:
             lines.append(f"  stickslip {r['variant']:<20} {r['wall_s']:8.3f} s wall ({r['integrator_s']:.3f} s "
                          f"integrator, {r['build_s']:.2f} s build)  error {r['max_bit_speed_error']:.1e} rad/s")

@@ -103,6 +103,39 @@ def test_bench_oscillator_report_format():
     assert "meets the 5 s target" in text and "failed: no compiler" in text
 
 
+def test_bench_targets_are_also_judged_as_speed_ups_measured_in_the_same_run(monkeypatch):
+    # The absolute targets were set on another day's machine; each bench also judges them as the
+    # speed-up they asked for over CVODES (7.6 s -> 5 s: 1.52x; 2.5 s -> 1 s: 2.5x) in its own run.
+    from studies import bench_oscillator, bench_simulate
+    times = {"pulses (funnel), CVODES + JIT": 9.0, "pulses (funnel), Radau (default)": 6.3}
+
+    class FakeSim:
+        stats = {"nsteps": 1}
+
+        def run(self, params, duration):
+            return self
+
+    def variants():
+        return [(name, lambda jit: FakeSim(), False) for name in times]
+
+    # perf_counter per variant: before and after building, before and after its one timed run
+    clock = iter([0.0, 0.0, 0.0, 9.0, 0.0, 0.0, 0.0, 6.3])
+    monkeypatch.setattr(bench_oscillator, "_variants", variants)
+    monkeypatch.setattr(bench_oscillator.time, "perf_counter", lambda: next(clock))
+    monkeypatch.setattr("toolbox.metrics.compute_metrics",
+                        lambda result, window_start: type("M", (), {"ssi": 1.0, "stick_fraction_creep": 0.0,
+                                                                    "mean_bit_speed": 1.0})())
+    report = bench_oscillator.run(repeats=1)
+    t = report["target_speedup"]
+    assert t["asked"] == pytest.approx(1.52) and t["measured"] == pytest.approx(9.0 / 6.3) and not t["met"]
+    assert "asks 1.52x): NOT met" in bench_oscillator.format_report(report)
+    # bench simulate: the same judgement from the case's rows
+    entry = {"case": "two-way, case 3", "target_s": 1.0, "target_met": False, "headline": "radau", "stickslip": [],
+             "target_speedup": {"asked": 2.5, "measured": 4.0, "met": True, "baseline_s": 2.5}}
+    text = bench_simulate.format_report({"duration_s": 100.0, "scipy_horizon_s": 10.0, "cases": [entry]})
+    assert "NOT met by radau" in text and "4.0x (the target, 2.5 s -> 1 s when set, asks 2.5x): met" in text
+
+
 def test_study_conclusion_states_the_damping_caveat():
     from studies.oscillator_only import conclusion, verdicts
     row = dict(law="stribeck", scale=100.0, stick_fraction=0.1, stick_slip_period=8.2, mean_bit_speed=13.0,

@@ -254,6 +254,19 @@ def test_integration_error_absurd_parameters(one_way):
     assert "t = 0 s" in str(err.value) and "bit_speed=0" in str(err.value)
 
 
+def test_make_step_failure_names_the_time_and_state(torsion):
+    # make_step runs through a buffered call of the one-step integrator; a CVODES failure inside it
+    # must still end as an IntegrationError with the solver's message, the time and the state.
+    pv = torsion.parameter_vector(PARAMS)
+    pv[:] = np.nan
+    sim = Simulator(torsion, dt=0.01)
+    with pytest.raises(IntegrationError, match="CV_FIRST_RHSFUNC_ERR") as err:
+        sim.make_step(torsion.rest_state(), np.array([OMEGA]), pv, t=3.0)
+    assert err.value.time == 3.0
+    with pytest.raises(ValueError, match="broadcast"):          # a wrong state length: no integration
+        sim.make_step(np.zeros(torsion.nx + 1), np.array([OMEGA]), torsion.parameter_vector(PARAMS))
+
+
 def test_make_step_matches_run(torsion):
     sim = Simulator(torsion, dt=0.01)
     pv = torsion.parameter_vector(PARAMS)

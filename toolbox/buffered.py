@@ -54,6 +54,11 @@ class BufferedFunction:
             raise ValueError(f"{self.fn.name()} takes {len(self.inputs)} arguments, got {len(args)}")
         for target, value in zip(self.inputs, args):
             target[:] = value
+        return self.evaluate()
+
+    def evaluate(self) -> list[np.ndarray]:
+        """Evaluate on what ``inputs`` hold now (a caller may update only some of them in place);
+        returns ``outputs`` (not copies)."""
         self._evaluate()
         if self._buffer.ret() != 0:
             raise RuntimeError(f"evaluating {self.fn.name()} failed (status {self._buffer.ret()})")

@@ -360,12 +360,26 @@ class Simulator:
         """
         if self._radau is not None:
             return self._radau_integrate(np.asarray(x, float), np.asarray(u, float)[None, :], p, t)[0][-1]
+        call, order, out = self._step_call()
+        values = {"x0": x, "u": u, "p": p}
         try:
-            res = self._one_step(x0=x, u=u, p=p)
+            result = call(*[values.get(name, 0.0) for name in order])[out]
         except RuntimeError as err:
             raise IntegrationError(_last_line(err), float(t), np.asarray(x, float),
                                    self.model.state_names) from err
-        return np.asarray(res["xf"]).ravel()
+        return result.copy()
+
+    def _step_call(self):
+        """The one-step function bound to numpy buffers (a controller calls it every sample: a plain
+        call converts its arguments and results, 50-150 us a call), its input names and the index
+        of ``xf``."""
+        cached = self.__dict__.get("_step_buffer")
+        if cached is None or cached[0] is not self._one_step:
+            from .buffered import BufferedFunction
+            fn = self._one_step
+            cached = self._step_buffer = (fn, BufferedFunction(fn), [fn.name_in(i) for i in range(fn.n_in())],
+                                          fn.index_out("xf"))
+        return cached[1:]
 
     def run(self, params: PlantParameters | np.ndarray, duration: float,
             x0: np.ndarray | None = None,
