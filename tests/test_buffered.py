@@ -37,3 +37,35 @@ def test_misuse_is_refused():
         call(np.zeros(2), np.zeros(2))
     with pytest.raises(ValueError):
         call(np.zeros(3))              # wrong length: numpy refuses the copy
+
+
+def test_threads_do_not_share_arguments_or_results():
+    # A simulator cached per process is shared by the threads of a Dask worker: each thread must
+    # get its own buffers, or one thread's call overwrites another's arguments and results.
+    import threading
+    x = ca.MX.sym("x", 50)
+    call = BufferedFunction(ca.Function("f", [x], [ca.cumsum(ca.sin(x))]))
+    errors = []
+
+    def worker(seed):
+        rng = np.random.default_rng(seed)
+        for _ in range(300):
+            value = rng.normal(size=50)
+            out = call(value)[0].copy()
+            if not np.array_equal(out, np.cumsum(np.sin(value))):
+                errors.append(seed)
+                return
+
+    import sys
+    interval = sys.getswitchinterval()
+    sys.setswitchinterval(1e-5)      # switch threads often: shared buffers then fail every time
+    try:
+        threads = [threading.Thread(target=worker, args=(seed,)) for seed in range(4)]
+        for t in threads:
+            t.start()
+        for t in threads:
+            t.join()
+    finally:
+        sys.setswitchinterval(interval)
+    assert errors == []
+    assert call.inputs[0].shape == (50,)      # the calling thread's own arrays
