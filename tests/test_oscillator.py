@@ -323,3 +323,45 @@ def test_flow_lps_helper():
     assert flow_lps(20.0) == pytest.approx(0.02)
     assert flow_split_fraction(0.018, 0.04) == pytest.approx(0.0750054, rel=1e-6)
     assert isinstance(seed000().cycle(flow_lps(20.0)), OscillatorCycle)
+
+
+@pytest.mark.parametrize("which", ["seed000", "seed000 x100", "datasheet"])
+def test_nearest_pulse_torque_is_the_full_sum_to_the_last_bit(which):
+    # impact_torque_expr evaluates only the pulse nearest the phase when no two windows can meet;
+    # the dropped terms are exactly zero (tanh saturated), so value and derivatives must equal the
+    # sum over every pulse bit for bit, at any phase and flow.
+    from toolbox.oscillator import SMOOTH_EDGE, _pulses_never_overlap, _torque_of_phase, impact_torque_expr
+    from studies.commands.oscillator import make_tool
+    tool = {"seed000": seed000(), "seed000 x100": make_tool("seed000", 100.0),
+            "datasheet": DataSheetOscillator(**TABLE)}[which]
+    assert _pulses_never_overlap(tool, SMOOTH_EDGE)
+    phase, flow = ca.SX.sym("phase"), ca.SX.sym("flow")
+    nearest = impact_torque_expr(tool, phase, flow)
+    full = _torque_of_phase(tool, phase, flow, ca, SMOOTH_EDGE)
+    both = ca.Function("both", [phase, flow], [nearest, full, ca.jacobian(nearest, phase), ca.jacobian(full, phase),
+                                               ca.jacobian(nearest, flow), ca.jacobian(full, flow)])
+    phases = np.concatenate([np.linspace(-2.0, 3.0, 20001), np.random.default_rng(5).uniform(-50.0, 50.0, 5000)])
+    flows = (0.015, 0.02, 0.03) if which == "datasheet" else (0.001, 0.015, 0.03, 0.1, 0.2)
+    for q in flows:
+        out = [np.asarray(v).ravel() for v in both(phases[None, :], q)]
+        assert np.max(np.abs(out[0])) > 0
+        for a, b in zip(out[0::2], out[1::2]):
+            np.testing.assert_array_equal(a, b)
+
+
+def test_pulses_that_could_meet_keep_the_full_sum():
+    # Impacts 0.25 % of a cycle apart with 0.2 ms contacts (0.22 % of a cycle at 11 Hz): the
+    # smooth windows' tails overlap, so the nearest-pulse shortcut would be wrong there and the
+    # full sum is kept.
+    from toolbox.oscillator import SMOOTH_EDGE, _pulses_never_overlap, _torque_of_phase, impact_torque_expr
+    close = DataSheetOscillator(**TABLE, impact_phases=(0.5, 0.5025), impulse_signs=(1, 1))
+    assert not _pulses_never_overlap(close, SMOOTH_EDGE)
+    phase, flow = ca.SX.sym("phase"), ca.SX.sym("flow")
+    expr = ca.Function("e", [phase, flow], [impact_torque_expr(close, phase, flow)])
+    full = ca.Function("f", [phase, flow], [_torque_of_phase(close, phase, flow, ca, SMOOTH_EDGE)])
+    phases = np.linspace(0.49, 0.52, 3001)[None, :]
+    np.testing.assert_array_equal(np.asarray(expr(phases, 0.03)), np.asarray(full(phases, 0.03)))
+    # ... where the shortcut would indeed be wrong (at 30 L/s, 11 Hz: the tails meet)
+    from toolbox.oscillator import _nearest_pulse_torque
+    shortcut = ca.Function("s", [phase, flow], [_nearest_pulse_torque(close, phase, flow, SMOOTH_EDGE)])
+    assert np.max(np.abs(np.asarray(shortcut(phases, 0.03)) - np.asarray(full(phases, 0.03)))) > 1e-6

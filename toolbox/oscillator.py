@@ -753,6 +753,69 @@ def _torque_of_phase(tool: Any, phase: Any, flow: Any, lib, edge: float) -> Any:
     return total
 
 
+#: ``tanh(x)`` is exactly -1 in double precision for x <= -19.1: a window ``S(u) S(1 - u)`` is
+#: exactly 0 (and so are its derivatives) for ``u <= -19.1 edge`` or ``u >= 1 + 19.1 edge``.
+_TANH_SATURATION = 19.1
+
+
+def _pulses_never_overlap(tool: Any, edge: float, flows=None) -> bool:
+    """True when, at every flow of the grid (m^3/s; default 0.1-250 L/s, beyond any rig's pumps),
+    each pulse's window is exactly zero wherever another pulse's centre is nearer.
+
+    Then only the nearest pulse contributes to the torque, to the last bit; the check keeps a
+    factor 2 of margin on the distance between pulse centres (seed000: at least 5.7 pulse widths
+    either side of each pulse, at 200 L/s, against 0.88 needed).
+    """
+    reach = 0.5 + _TANH_SATURATION * edge          # half the support of a window [pulse widths]
+    for q in (np.geomspace(1e-4, 0.25, 400) if flows is None else flows):
+        try:
+            d = tool.train_terms(float(q))
+        except ValueError:      # a flow the tool's data do not cover: unknown, so keep every pulse
+            return False
+        period = float(d["period"])
+        starts = np.asarray(d["impact_times"], float) / period
+        widths = np.asarray(d["widths"], float) / period
+        if not (np.all(np.isfinite(starts)) and np.all(np.isfinite(widths)) and np.all(widths > 0)):
+            return False
+        centres = starts + 0.5 * widths
+        for i in range(len(centres)):
+            for j in range(i + 1, len(centres)):
+                gap = abs(centres[i] - centres[j]) % 1.0
+                gap = min(gap, 1.0 - gap)
+                # A point nearer to j than to i lies at least gap / 2 from i's centre.
+                if gap / 2 < 2.0 * reach * max(widths[i], widths[j]):
+                    return False
+    return True
+
+
+def _nearest_pulse_torque(tool: Any, phase: Any, flow: Any, edge: float) -> Any:
+    """:func:`_torque_of_phase` with only the pulse whose centre is nearest the phase evaluated.
+
+    Valid where :func:`_pulses_never_overlap` holds: the other pulses' terms are exactly zero
+    there, so the torque and its derivatives are the same to the last bit, at a quarter of the
+    sines and tanh's (the right-hand side's costliest operations on the pulse-resolved plant).
+    """
+    import casadi as ca
+    d = tool.train_terms(flow)
+    period = d["period"]
+    norm = (2.0 / math.pi) / _window_integral(edge)
+    pulses = []
+    for onset, width, h in zip(d["impact_times"], d["widths"], d["impulses"]):
+        c, wph = onset / period, width / period
+        x = phase - (c + 0.5 * wph)
+        distance = ca.fabs(x - ca.floor(x + 0.5))           # cycles to this pulse's centre
+        pulses.append((distance, c, wph, 0.5 * math.pi * h / width * norm))
+    best = pulses[0]
+    for candidate in pulses[1:]:
+        nearer = candidate[0] < best[0]
+        best = tuple(ca.if_else(nearer, a, b) for a, b in zip(candidate, best))
+    _, c, wph, amp = best
+    x = phase - c
+    s = x - ca.floor(x + 0.5)       # as in _torque_of_phase: the same operations on the same values
+    u = s / wph
+    return amp * ca.sin(math.pi * u) * _smooth_step(u, edge, ca.tanh) * _smooth_step(1.0 - u, edge, ca.tanh)
+
+
 def impact_torque_expr(tool: Any, phase_sx: Any, flow_sx: Any, edge: float = SMOOTH_EDGE) -> Any:
     """Smooth CasADi expression of the oscillator torque on the valve body [N m].
 
@@ -768,9 +831,22 @@ def impact_torque_expr(tool: Any, phase_sx: Any, flow_sx: Any, edge: float = SMO
     multiplied by tanh steps at both ends (no if_else) and normalised so that its time integral
     is exactly the signed impulse ``H_k``; the phase is wrapped with ``floor`` half a cycle away
     from each pulse, where the pulse and all its derivatives vanish to machine precision.
+
+    Where no two pulses' windows can meet at any flow (:func:`_pulses_never_overlap`, checked
+    once per tool and edge), only the pulse nearest the phase is evaluated: the others are exactly
+    zero there, so the value and its derivatives are unchanged to the last bit, and the
+    expression costs a quarter of the sines and tanh's.
     """
     import casadi as ca
+    key = (id(tool), edge)
+    if _NEAREST_OK.get(key, (None,))[0] is not tool:
+        _NEAREST_OK[key] = (tool, _pulses_never_overlap(tool, edge))
+    if _NEAREST_OK[key][1]:
+        return _nearest_pulse_torque(tool, phase_sx, flow_sx, edge)
     return _torque_of_phase(tool, phase_sx, flow_sx, ca, edge)
+
+
+_NEAREST_OK: dict = {}    # (id(tool), edge) -> (tool, checked): the check costs ~0.1 s per tool
 
 
 def impact_torque_smooth(tool: Any, phase: np.ndarray, flow: float, edge: float = SMOOTH_EDGE) -> np.ndarray:
