@@ -48,8 +48,9 @@ def default_solver(model: SymbolicModel) -> str:
     lightly damped radial mode) or with pulse-resolved oscillator impacts, when a C compiler is
     available; ``"cvodes"`` otherwise.
 
-    On the pulse-resolved plant Radau is 2.1 times (torsion alone) and 2.3 times (one-way) faster
-    than CVODES + JIT and 5-6 times closer to the capped-step reference (docs/simulation-speed.md).
+    On the pulse-resolved plant Radau is 2.1 times (torsion alone, 10 s) and 2.06 times (one-way,
+    100 s) faster than CVODES + JIT and 5-6 times closer to the capped-step reference
+    (docs/simulation-speed.md).
     """
     from .radau import compiler_available
     small = (model.nx <= RADAU_AUTO_LIMITS["states"]
@@ -247,7 +248,7 @@ class Simulator:
         (:data:`RADAU_AUTO_LIMITS`: the seed-001 plant with a rigid or a separate bit, any top
         drive, with or without the pulse-resolved tool), else ``cvodes``.
         ``radau``: adaptive 3-stage Radau IIA, L-stable, compiled to C from the model
-        (:mod:`toolbox.radau`); where the BHA touches the wall, 2.7-3.8 times faster than CVODES
+        (:mod:`toolbox.radau`); where the BHA touches the wall, 3.4-6.1 times faster than CVODES
         at matched accuracy (docs/simulation-speed.md, ``stickslip bench simulate``).
         ``cvodes``/``idas``: SUNDIALS variable-step BDF.
         ``rk4``: classical fixed-step Runge-Kutta, ``substeps`` steps per output step, unrolled
