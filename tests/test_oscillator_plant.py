@@ -125,3 +125,20 @@ def test_stribeck_law_has_static_friction():
     # Tucker-Wang (a 55 kN m s/rad damper near 0) lets it creep at ~0.1 rad/s
     assert bit_rock_torque("stribeck", 0.01, P) > 0.7 * Wb0 * P["stribeck_static"]
     assert bit_rock_torque("tucker-wang", 0.01, P) < 0.05 * Wb0 * P["stribeck_static"]
+
+
+@pytest.mark.parametrize("coupling", ["none", "one-way"])
+def test_default_integrator_matches_a_tight_capped_reference(coupling):
+    # PulseSimulator's default (Radau where compiled) against CVODES at rtol 1e-10 with every step
+    # capped at a quarter of the narrowest pulse, over 2 s at 30 L/s.  Measured: 2.8e-9 (torsion)
+    # and 5.8e-9 rad/s (one-way) on Radau, 2.8e-6 and 6.2e-7 on CVODES at its default; bounds 1e-7
+    # (Radau, where it runs) and 1e-5 (CVODES).
+    tool = seed000()
+    model = build_model(ModelConfig(coupling=coupling, bit_dof=True, oscillator="pulses"), oscillator_tool=tool)
+    params = seed001().replace(flow_rate=0.030)
+    reference = PulseSimulator(model, tool=tool, solver="cvodes", method="cap", rtol=1e-10, atol=1e-12,
+                               max_step_fraction=0.25).run(params, 2.0)
+    for solver in ("auto", "cvodes"):
+        result = PulseSimulator(model, tool=tool, solver=solver).run(params, 2.0)
+        bound = 1e-7 if result.stats["solver"] == "radau" else 1e-5
+        assert np.max(np.abs(result["bit_speed"] - reference["bit_speed"])) < bound, solver
