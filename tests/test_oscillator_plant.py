@@ -142,3 +142,16 @@ def test_default_integrator_matches_a_tight_capped_reference(coupling):
         result = PulseSimulator(model, tool=tool, solver=solver).run(params, 2.0)
         bound = 1e-7 if result.stats["solver"] == "radau" else 1e-5
         assert np.max(np.abs(result["bit_speed"] - reference["bit_speed"])) < bound, solver
+
+
+def test_cap_method_on_either_integrator(torsional_pulses):
+    # The cap is compiled into Radau's step controller (one build), and applied to CVODES when
+    # auto falls to it (jit=False: no compiling).
+    radau_sim = PulseSimulator(torsional_pulses, method="cap")
+    if radau_sim.solver == "radau":
+        assert radau_sim._radau.max_step == pytest.approx(radau_sim.max_step)
+    cvodes_sim = PulseSimulator(torsional_pulses, method="cap", jit=False)
+    assert cvodes_sim.solver == "cvodes"
+    params = seed001().replace(flow_rate=0.030)
+    a, b = radau_sim.run(params, 0.5), cvodes_sim.run(params, 0.5)
+    assert np.max(np.abs(a["bit_speed"] - b["bit_speed"])) < 1e-5

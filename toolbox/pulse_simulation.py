@@ -63,26 +63,22 @@ class PulseSimulator(Simulator):
         self.funnel_gain, self.max_step_fraction = float(funnel_gain), float(max_step_fraction)
         if method == "funnel":
             sim_model = _with_funnel(model, tool, funnel_gain * atol)
+            self.max_step = None
         else:
             sim_model = model
-        super().__init__(sim_model, dt=dt, solver=solver, rtol=rtol, atol=atol, chunk=chunk,
-                         max_steps=max_steps, jit=jit)
-        if method == "cap":
             lo, hi = cap_flow_range
             widths = [min(float(w) for w in tool.train_terms(q)["widths"]) for q in np.linspace(lo, hi, 9)]
             self.max_step = self.max_step_fraction * min(widths)
-            if self.solver == "radau":
-                from .radau import RadauIntegrator
-                self._radau = RadauIntegrator(sim_model, self.dt, rtol=self.rtol, atol=self.atol,
-                                              max_step=self.max_step, jit=self.jit)
-                return
+        # Read by Simulator when it builds Radau (the cap is compiled into the step controller).
+        self._radau_max_step = self.max_step
+        super().__init__(sim_model, dt=dt, solver=solver, rtol=rtol, atol=atol, chunk=chunk,
+                         max_steps=max_steps, jit=jit)
+        if method == "cap" and self.solver != "radau":
             self._opts = dict(self._opts, max_step_size=self.max_step)
             dae = {"x": sim_model.x, "u": sim_model.u, "p": sim_model.p, "ode": sim_model.rhs}
             grid = self.dt * np.arange(1, self.steps_per_chunk + 1)
-            self._integrator = ca.integrator("plant", solver, dae, 0.0, grid, self._opts)
-            self._one_step = ca.integrator("plant_step", solver, dae, 0.0, self.dt, self._opts)
-        else:
-            self.max_step = None
+            self._integrator = ca.integrator("plant", self.solver, dae, 0.0, grid, self._opts)
+            self._one_step = ca.integrator("plant_step", self.solver, dae, 0.0, self.dt, self._opts)
 
     def make_step(self, x, u, p):
         x = np.asarray(x, float).ravel()

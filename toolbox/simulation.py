@@ -281,6 +281,7 @@ class Simulator:
     """
 
     _resolves_pulses = False  # PulseSimulator sets this
+    _radau_max_step = None    # largest Radau step [s] (PulseSimulator's cap method sets it)
 
     def __init__(self, model: SymbolicModel, dt: float = 1e-3, solver: str = "auto", rtol: float | None = None,
                  atol: float = 1e-10, chunk: float = 10.0, max_steps: int = 1_000_000, jit: bool | None = None,
@@ -322,7 +323,8 @@ class Simulator:
             # cache), say so and fall back to CVODES rather than refuse the run.
             from .radau import RadauIntegrator
             try:
-                self._radau = RadauIntegrator(model, self.dt, rtol=rtol, atol=atol, jit=True)
+                self._radau = RadauIntegrator(model, self.dt, rtol=rtol, atol=atol, jit=True,
+                                              max_step=self._radau_max_step)
             except RuntimeError as err:
                 import warnings
                 warnings.warn(f"Radau could not be compiled ({_last_line(err)}); using CVODES", RuntimeWarning,
@@ -336,7 +338,8 @@ class Simulator:
                                  "steps over them as BDF does): use toolbox.pulse_simulation.PulseSimulator")
             from .radau import RadauIntegrator
             if self._radau is None:
-                self._radau = RadauIntegrator(model, self.dt, rtol=rtol, atol=atol, jit=jit)
+                self._radau = RadauIntegrator(model, self.dt, rtol=rtol, atol=atol, jit=jit,
+                                              max_step=self._radau_max_step)
             self._integrator = self._one_step = None
         elif solver == "rk4":
             if model.config.lateral or model.config.bit_dof:
