@@ -37,7 +37,7 @@ DEFAULT_RTOL = {"cvodes": 1e-7, "idas": 1e-7, "rk4": 1e-7, "radau": 1e-7}
 
 
 #: ``auto`` uses Radau only on models at most this large (states; scalar operations of the
-#: right-hand side).  Radau evaluates the right-hand side ~16 times per step and compiles its
+#: right-hand side).  Radau evaluates the right-hand side ~11 times per step and compiles its
 #: elimination unrolled: on the averaged-oscillator model (1e4 operations) it compiles for 45 s and
 #: runs no faster than CVODES, on the N = 10 string (25 states) it gains 20 % for a 5 s compile.
 RADAU_AUTO_LIMITS = {"states": 12, "rhs_operations": 1000}
