@@ -163,6 +163,13 @@ class SpeedAdvisor(Controller):
     whirl_contact : float [-]
     on_move : callable, optional
         ``on_move(set_point_rad_s, band_rad_s)`` after every change (the NMPC moves its reference constraint).
+        With ``settle_time``, ``band_rad_s`` is ``None`` until the start has settled (no bound from the window yet).
+    settle_time : float or None [s]
+        Hold the window's bound back (``on_move(..., None)``) until the estimated bit speed has stayed within
+        ``settle_share`` of the set point for this long (then pass the latest band on): the recovery from the
+        first slip after break-out needs the reference above the window's top (measured at 280 kN: the top drive at
+        up to 144 rpm after the first slip of a start to 90 rpm).  ``None``: the bound from the first choice.
+    settle_share : float [-]
 
     Attributes
     ----------
@@ -173,7 +180,7 @@ class SpeedAdvisor(Controller):
     def __init__(self, inner: Controller, window: SpeedWindow, band: tuple[float, float], *,
                  escape_rpm: float | None = None, escape_hold: float = 8.0, return_rate: float = 0.5,
                  whirl_acceleration: float = WHIRL_ACCELERATION, whirl_contact: float = WHIRL_CONTACT,
-                 on_move=None, name: str | None = None):
+                 on_move=None, name: str | None = None, settle_time: float | None = None, settle_share: float = 0.1):
         self.inner, self.window, self.band = inner, window, (float(band[0]), float(band[1]))
         self.escape_rpm = None if escape_rpm is None else float(escape_rpm)
         self.escape_hold, self.return_rate = float(escape_hold), float(return_rate)
@@ -182,13 +189,20 @@ class SpeedAdvisor(Controller):
                              "rad/s^2 > 0")
         self.whirl_acceleration, self.whirl_contact = float(whirl_acceleration), float(whirl_contact)
         self.on_move = on_move
+        if settle_time is not None and not (math.isfinite(settle_time) and settle_time >= 0):
+            raise ValueError(f"settle_time = {settle_time!r} s: must be None or finite and >= 0")
+        if not (math.isfinite(settle_share) and 0 < settle_share < 1):
+            raise ValueError(f"settle_share = {settle_share!r}: must lie in (0, 1)")
+        self.settle_time, self.settle_share = settle_time, float(settle_share)
         self.name = name or f"{inner.name} + speed window"
         self.drives = tuple(inner.drives)
         if getattr(inner, "sample_time", None) is not None:     # the runner's case builder reads it (an MPC's step)
             self.sample_time = inner.sample_time
         self.log: list[tuple[float, float, str]] = []
-        # (t0, rpm at t0 or NaN for a step, rpm aimed at or FOLLOW for the driller's target): steps and ramps
-        self._segments: list[tuple[float, float, float]] = []
+        # (t0, rpm at t0 or NaN for a step, rpm aimed at or FOLLOW for the driller's target, ramp rate [rpm/s]):
+        # steps and ramps
+        self._segments: list[tuple[float, float, float, float]] = []
+        self._drive_rate: float | None = None
         self._rpm = math.nan
         self._escape_until: float | None = None
 
@@ -203,23 +217,45 @@ class SpeedAdvisor(Controller):
         t = np.atleast_1d(np.asarray(time, float))
         starts = np.array([s[0] for s in self._segments])
         idx = np.clip(np.searchsorted(starts, t, side="right") - 1, 0, len(starts) - 1)
-        t0, r0, r1 = (np.array([s[j] for s in self._segments])[idx] for j in range(3))
+        t0, r0, r1, rate = (np.array([s[j] for s in self._segments])[idx] for j in range(4))
         follow = np.isinf(r1)
         if follow.any():
             r1 = r1.copy()
             r1[follow] = [self._driller(float(x)) / RPM for x in t[follow]]
-        rate = self.return_rate / RPM                   # rpm/s
         ramp = np.where(np.isnan(r0), r1, r0 + np.sign(r1 - r0) * np.minimum(np.abs(r1 - r0), rate * (t - t0)))
         return ramp * RPM
 
-    def _move(self, t: float, rpm: float, reason: str, ramp: bool = False, band=None, follow: bool = False) -> None:
-        start = float(self.setpoint(t) / RPM) if ramp else math.nan
-        self._segments.append((float(t), start, FOLLOW if follow else float(rpm)))
+    def _move(self, t: float, rpm: float, reason: str, ramp: bool = False, band=None, follow: bool = False,
+              rate: float | None = None) -> None:
+        """Move the set point to ``rpm`` (or to following the driller's target): a step, or with ``ramp`` a ramp
+        from the set point now at ``rate`` [rad/s^2] (default ``return_rate``)."""
+        now = self.setpoint(t) if self._segments else self._driller(t)
+        start = float(now / RPM) if ramp else math.nan
+        rate = self.return_rate if rate is None else rate
+        self._segments.append((float(t), start, FOLLOW if follow else float(rpm), rate / RPM))
         self._rpm, self._following = rpm, follow
         self.log.append((float(t), float(rpm), reason))
         logger.info("%s: t = %.1f s: %s", self.name, t, reason)
+        self._band_now = band if band is not None else self.band_around(rpm)
         if self.on_move is not None:
-            self.on_move(rpm * RPM, band if band is not None else self.band_around(rpm))
+            self.on_move(rpm * RPM, self._band_now if self.settled_at is not None else None)
+
+    def _watch_settling(self, t: float, estimate: Estimate | None) -> None:
+        """Mark the start settled once the estimated bit speed has stayed near the set point for ``settle_time``, and
+        pass the window's bound on then."""
+        if self.settled_at is not None or estimate is None or "bit_speed" not in estimate.names:
+            return
+        sp = self.setpoint(t)
+        if abs(estimate["bit_speed"] - sp) > self.settle_share * sp:
+            self._near_since = None
+            return
+        self._near_since = t if self._near_since is None else self._near_since
+        if t - self._near_since >= self.settle_time:
+            self.settled_at = float(t)
+            logger.info("%s: t = %.1f s: settled (bit within %g %% of the set point for %g s): the window's bound "
+                        "applies", self.name, t, 100 * self.settle_share, self.settle_time)
+            if self.on_move is not None:
+                self.on_move(sp, self._band_now)
 
     def band_around(self, rpm: float) -> tuple[float, float]:
         """The safe interval holding ``rpm``, clipped to the band [rad/s] (the band itself if none holds it)."""
@@ -233,7 +269,16 @@ class SpeedAdvisor(Controller):
     def reset(self, context: ControlContext) -> None:
         self.log, self._segments = [], []
         self._rpm, self._escape_until, self._following = math.nan, None, False
+        #: time [s] the start settled (the window's bound applies from then); at once without ``settle_time``
+        self.settled_at: float | None = 0.0 if self.settle_time is None else None
+        self._near_since: float | None = None
         self._driller = context.speed_setpoint
+        # The driller's target reaches the controller through the drive's ramp (toolbox.rig.ramped_setpoint); a
+        # speed the advisor chooses instead goes the same way, so that a run that holds a speed of its window starts
+        # as the window's own run at that speed did (measured: the step to 90 rpm at t = 0 of 280 kN / 80 rpm with
+        # the band 50-110 rpm ended in stick-slip where the window's ramped start at 90 rpm ends free).
+        rig = getattr(context, "rig", None)
+        self._drive_rate = None if rig is None else float(rig.drive.speed_reference_rate_limit)
         self._window = self.window
         self._target = math.nan
         self._follow_target(0.0)
@@ -249,15 +294,17 @@ class SpeedAdvisor(Controller):
         lo, hi = self.band
         clipped = min(max(target, lo), hi)
         rpm, reason = choose_setpoint(self._window, clipped, self.band)
-        if rpm == clipped:                     # the target (the driller's, as it moves)
+        ramp = dict(ramp=self._drive_rate is not None, rate=self._drive_rate)
+        if rpm == clipped:                     # the target (the driller's, as it moves: ramped already)
             if not self._following:
-                self._move(t, rpm, reason, follow=True)
+                self._move(t, rpm, reason, follow=True, **(ramp if self._segments else {}))
             self._rpm = rpm
         elif self._following or rpm != self._rpm:
-            self._move(t, rpm, reason)
+            self._move(t, rpm, reason, **ramp)
 
     def step(self, t: float, measurement: Measurement, estimate: Estimate | None = None) -> Command:
         self._follow_target(t)
+        self._watch_settling(t, estimate)
         level = getattr(measurement, "lateral_vibration_sample", None)
         contact = getattr(measurement, "contact_sample", None)
         if self._escape_until is not None and t >= self._escape_until:

@@ -456,6 +456,10 @@ def window_case(case: ClosedLoopCase) -> dict:
 
 #: The advisor leaves rolling at this fraction of the speed from which rolling can hold (toolbox.whirl).
 ESCAPE_FRACTION = 0.85
+#: The NMPC's reference takes the window's bound once its estimated bit speed has stayed within 10 % of the set
+#: point this long [s]: about one torsional period of the pendulum (7.6 s), so the first slip after break-out is
+#: over (controllers.speed_advisor.SpeedAdvisor, settle_time).
+SETTLE_TIME = 8.0
 
 
 def _speed_advisor(case: ClosedLoopCase, controller, design: PlantParameters, window):
@@ -476,8 +480,12 @@ def _speed_advisor(case: ClosedLoopCase, controller, design: PlantParameters, wi
         no_window = band[0] == band[1]
 
         def on_move(setpoint, limits, _set=controller.set_speed_window):
-            _set(setpoint, (min(limits[0], lo0), max(limits[1], hi0) if no_window else limits[1]))
-    return SpeedAdvisor(controller, speed_window, band, escape_rpm=escape, on_move=on_move)
+            if limits is None:                 # the start has not settled: the NMPC's own window
+                _set(setpoint, (lo0, hi0))
+            else:
+                _set(setpoint, (min(limits[0], lo0), max(limits[1], hi0) if no_window else limits[1]))
+    return SpeedAdvisor(controller, speed_window, band, escape_rpm=escape, on_move=on_move,
+                        settle_time=None if on_move is None else SETTLE_TIME)
 
 
 def _speed_choice(case: ClosedLoopCase, advisor) -> dict:

@@ -157,3 +157,54 @@ def test_advisor_follows_a_moving_target_while_it_is_free():
     trace = adv.setpoint_trace(np.array([10.0, 50.0, 56.0, 65.0])) / RPM
     assert trace == pytest.approx([20.0, 100.0, 110.0, 110.0])
     assert len(adv.log) == 2                   # follow from t = 0, hold 110 rpm from 55.5 s: no log per sample
+
+
+@dataclass(frozen=True)
+class RigContext:
+    """A context with the rig: the advisor ramps a speed it chooses at the drive's reference rate limit."""
+
+    speed_setpoint: object
+    rig: object
+
+
+def test_advisor_ramps_a_chosen_speed_as_the_drive_ramps_the_drillers():
+    """At 220 kN the window (80-110 rpm free) puts a target of 60 rpm at 80 rpm.  The driller's target reaches the
+    advisor already ramped from rest at the drive's 2 rad/s^2 (toolbox.rig.ramped_setpoint); the chosen 80 rpm must
+    come the same way, as the window's own run at 80 rpm did -- not as a step at t = 0.  Exact to rounding: the set
+    point is the ramp 2 t rad/s until 80 rpm (4.19 s)."""
+    from toolbox.rig import RigParameters
+    rig = RigParameters()
+    rate = rig.drive.speed_reference_rate_limit
+    assert rate == pytest.approx(2.0)
+    adv = SpeedAdvisor(Recorder(), window(), (50.0, 90.0))
+    adv.reset(RigContext(lambda t: min(rate * t, 60 * RPM), rig))
+    t_top = 80 * RPM / rate
+    times = np.array([0.0, 1.0, 3.0, t_top, t_top + 1.0, 20.0])
+    for t in np.arange(0.0, 20.01, 0.1):
+        adv.step(float(t), meas(float(t)))
+    assert adv.setpoint_trace(times) == pytest.approx(np.minimum(rate * times, 80 * RPM), abs=1e-12)
+    assert [r for _, r, _ in adv.log] == [80.0]          # one choice, logged once
+
+
+def test_advisor_holds_the_windows_bound_back_until_the_start_has_settled():
+    """With settle_time, on_move gets no band (None) until the estimated bit speed has stayed within 10 % of the set
+    point for settle_time: a slip that leaves the band restarts the clock; then the latest band is passed on."""
+    from toolbox.closed_loop import Estimate
+    moves = []
+    adv = SpeedAdvisor(Recorder(), window(), (90.0, 150.0), settle_time=8.0,
+                       on_move=lambda sp, band: moves.append((sp, band)))
+    adv.reset(context(120.0))
+    assert moves == [(pytest.approx(110 * RPM), None)]
+
+    def est(t, w):
+        return Estimate(t, ("bit_speed",), np.array([w]), np.eye(1), 1)
+
+    sp = 110 * RPM
+    for t, w in [(0.0, 0.0), (10.0, sp), (15.0, 1.05 * sp), (16.0, 1.2 * sp), (17.0, sp), (24.9, 0.95 * sp)]:
+        adv.step(t, meas(t), est(t, w))
+    assert adv.settled_at is None and len(moves) == 1    # the slip at 16 s restarted the clock
+    adv.step(25.0, meas(25.0), est(25.0, 0.91 * sp))
+    assert adv.settled_at == 25.0
+    assert moves[-1][1] == pytest.approx((90 * RPM, 110 * RPM))
+    with pytest.raises(ValueError, match="settle_time"):
+        SpeedAdvisor(Recorder(), window(), (90.0, 150.0), settle_time=-1.0)
