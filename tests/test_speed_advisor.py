@@ -208,3 +208,32 @@ def test_advisor_holds_the_windows_bound_back_until_the_start_has_settled():
     assert moves[-1][1] == pytest.approx((90 * RPM, 110 * RPM))
     with pytest.raises(ValueError, match="settle_time"):
         SpeedAdvisor(Recorder(), window(), (90.0, 150.0), settle_time=-1.0)
+
+
+def test_nmpc_reference_bound_waits_for_the_start_to_settle():
+    """The closed loop's wiring (studies.closed_loop_study._speed_advisor): an NMPC told a window keeps its own
+    reference window (30-200 rpm) through the start, and takes the top of the safe interval once its estimated
+    bit speed has stayed within 10 % of the set point for SETTLE_TIME; the low end stays its own."""
+    from toolbox.closed_loop import Estimate
+    from toolbox.parameters import seed001
+    from studies.closed_loop_study import SETTLE_TIME, ClosedLoopCase, _speed_advisor
+
+    class NMPCStub(Recorder):
+        name = "nmpc-stub"
+
+        def __init__(self):
+            self.settings = type("S", (), {"speed_window": (30 * RPM, 200 * RPM)})()
+            self.windows = []
+
+        def set_speed_window(self, setpoint, limits):
+            self.windows.append(tuple(limits))
+
+    inner = NMPCStub()
+    adv = _speed_advisor(ClosedLoopCase(controller="nmpc"), inner, seed001(), (window(), 120.0, (90.0, 150.0)))
+    adv.reset(context(120.0))
+    assert inner.windows == [pytest.approx((30 * RPM, 200 * RPM))]
+    sp = 110 * RPM
+    for t in np.arange(20.0, 20.0 + SETTLE_TIME + 0.05, 0.1):
+        adv.step(float(t), meas(float(t)), Estimate(float(t), ("bit_speed",), np.array([sp]), np.eye(1), 1))
+    assert adv.settled_at == pytest.approx(20.0 + SETTLE_TIME)
+    assert inner.windows[-1] == pytest.approx((30 * RPM, 110 * RPM))
