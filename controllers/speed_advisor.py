@@ -11,7 +11,9 @@ logic, :mod:`controllers.mpc`): the wrapped controller sees the advisor's set po
 ``speed_setpoint`` and tracks it.  When a downhole telemetry word reports lateral vibration (RMS lateral
 acceleration above ``whirl_acceleration`` or contact over more than ``whirl_contact`` of its window), the
 advisor marks the speed it holds as not free and moves to the next free speed in the band; every change and
-its reason is logged (``log``) and written to the Python logger.
+its reason is logged (``log``) and written to the Python logger.  A speed it chooses instead of the driller's
+target is approached at the drive's reference rate limit (the way the drive passes the driller's target on), and
+with ``settle_time`` the window's bound reaches ``on_move`` only once the start has settled.
 """
 
 from __future__ import annotations
