@@ -201,9 +201,9 @@ class SpeedAdvisor(Controller):
         if getattr(inner, "sample_time", None) is not None:     # the runner's case builder reads it (an MPC's step)
             self.sample_time = inner.sample_time
         self.log: list[tuple[float, float, str]] = []
-        # (t0, rpm at t0 or NaN for a step, rpm aimed at or FOLLOW for the driller's target, ramp rate [rpm/s]):
-        # steps and ramps
-        self._segments: list[tuple[float, float, float, float]] = []
+        # (t0, rpm at t0 or NaN for a step, rpm aimed at or FOLLOW for the driller's target, ramp rate [rpm/s], the
+        # top [rpm] a followed target is held below): steps and ramps
+        self._segments: list[tuple[float, float, float, float, float]] = []
         self._drive_rate: float | None = None
         self._rpm = math.nan
         self._escape_until: float | None = None
@@ -219,11 +219,11 @@ class SpeedAdvisor(Controller):
         t = np.atleast_1d(np.asarray(time, float))
         starts = np.array([s[0] for s in self._segments])
         idx = np.clip(np.searchsorted(starts, t, side="right") - 1, 0, len(starts) - 1)
-        t0, r0, r1, rate = (np.array([s[j] for s in self._segments])[idx] for j in range(4))
+        t0, r0, r1, rate, cap = (np.array([s[j] for s in self._segments])[idx] for j in range(5))
         follow = np.isinf(r1)
         if follow.any():
             r1 = r1.copy()
-            r1[follow] = [self._driller(float(x)) / RPM for x in t[follow]]
+            r1[follow] = np.minimum([self._driller(float(x)) / RPM for x in t[follow]], cap[follow])
         ramp = np.where(np.isnan(r0), r1, r0 + np.sign(r1 - r0) * np.minimum(np.abs(r1 - r0), rate * (t - t0)))
         return ramp * RPM
 
@@ -234,8 +234,9 @@ class SpeedAdvisor(Controller):
         now = self.setpoint(t) if self._segments else self._driller(t)
         start = float(now / RPM) if ramp else math.nan
         rate = self.return_rate if rate is None else rate
-        self._segments.append((float(t), start, FOLLOW if follow else float(rpm), rate / RPM))
-        self._rpm, self._following = rpm, follow
+        cap = self._follow_cap(rpm) if follow else math.inf
+        self._segments.append((float(t), start, FOLLOW if follow else float(rpm), rate / RPM, cap))
+        self._rpm, self._following, self._cap = rpm, follow, cap
         self.log.append((float(t), float(rpm), reason))
         logger.info("%s: t = %.1f s: %s", self.name, t, reason)
         self._band_now = band if band is not None else self.band_around(rpm)
@@ -259,6 +260,21 @@ class SpeedAdvisor(Controller):
             if self.on_move is not None:
                 self.on_move(sp, self._band_now)
 
+    def _follow_cap(self, rpm: float) -> float:
+        """The top [rpm] of the interval (clean first, then free) that holds a followed target ``rpm``, within the
+        band: the driller's ramp beyond it is not the advisor's set point, now or in an MPC's horizon (measured at
+        280 kN / 120 rpm, band 90-150: following the ramp to 120 rpm until it left the clean 90-100 rpm showed the
+        NMPC a target of 120 rpm over its horizon, and the start rolled where the window's start at 100 rpm did
+        not).  Without a band (the target alone) nothing is held."""
+        lo, hi = self.band
+        if not lo < hi:
+            return math.inf
+        for flags in (self._window.clean, self._window.safe):
+            for a, b in safe_intervals(self._window.rpm, flags):
+                if a - 1e-9 <= rpm <= b + 1e-9:
+                    return min(b, hi) if b < self._window.rpm[-1] else hi
+        return hi
+
     def band_around(self, rpm: float) -> tuple[float, float]:
         """The safe interval holding ``rpm``, clipped to the band [rad/s] (the band itself if none holds it)."""
         lo, hi = self.band
@@ -270,7 +286,7 @@ class SpeedAdvisor(Controller):
     # -- the Controller contract ---------------------------------------------------------------------------
     def reset(self, context: ControlContext) -> None:
         self.log, self._segments = [], []
-        self._rpm, self._escape_until, self._following = math.nan, None, False
+        self._rpm, self._escape_until, self._following, self._cap = math.nan, None, False, math.inf
         #: time [s] the start settled (the window's bound applies from then); at once without ``settle_time``
         self.settled_at: float | None = 0.0 if self.settle_time is None else None
         self._near_since: float | None = None
@@ -298,7 +314,7 @@ class SpeedAdvisor(Controller):
         rpm, reason = choose_setpoint(self._window, clipped, self.band)
         ramp = dict(ramp=self._drive_rate is not None, rate=self._drive_rate)
         if rpm == clipped:                     # the target (the driller's, as it moves: ramped already)
-            if not self._following:
+            if not self._following or self._follow_cap(rpm) != self._cap:
                 self._move(t, rpm, reason, follow=True, **(ramp if self._segments else {}))
             self._rpm = rpm
         elif self._following or rpm != self._rpm:

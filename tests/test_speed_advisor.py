@@ -237,3 +237,16 @@ def test_nmpc_reference_bound_waits_for_the_start_to_settle():
         adv.step(float(t), meas(float(t)), Estimate(float(t), ("bit_speed",), np.array([sp]), np.eye(1), 1))
     assert adv.settled_at == pytest.approx(20.0 + SETTLE_TIME)
     assert inner.windows[-1] == pytest.approx((30 * RPM, 110 * RPM))
+
+
+def test_advisor_holds_a_followed_target_below_the_top_of_its_interval():
+    """The driller's target ramps from rest to 140 rpm; 80-110 rpm is free, so the advisor follows the ramp up to
+    110 rpm and the set point -- also the one an MPC reads over its horizon -- never shows the ramp beyond it.
+    Without a band (the target alone) the followed target is not held."""
+    adv = SpeedAdvisor(Recorder(), window(), (90.0, 150.0))
+    adv.reset(context(0.0).__class__(lambda t: min(20.0 * t, 140.0) * RPM))
+    trace = adv.setpoint_trace(np.array([2.0, 5.0, 5.5, 6.0, 7.0, 60.0])) / RPM   # read before the steps: a horizon
+    assert trace == pytest.approx([40.0, 100.0, 110.0, 110.0, 110.0, 110.0])
+    alone = SpeedAdvisor(Recorder(), SpeedWindow(220e3, (140.0,), (True,), ("not simulated",)), (140.0, 140.0))
+    alone.reset(context(0.0).__class__(lambda t: (140.0 if t < 30 else 160.0) * RPM))
+    assert alone.setpoint_trace(np.array([10.0, 40.0])) / RPM == pytest.approx([140.0, 160.0])
