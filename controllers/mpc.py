@@ -51,7 +51,7 @@ from toolbox.rig import DiscretePI, rate_limit
 
 from .base import Command, ControlContext, Controller, Estimate, Measurement
 from .prediction import (DISTURBANCE_ESTIMATE, PredictionModel, PressureTable, TableGrid,
-                         build_prediction_model)
+                         build_prediction_model, compiled)
 from .speed_control import softspeed_tuning
 
 __all__ = ["NMPCSettings", "NMPCController", "SoftSpeedFallback", "StepRecord", "nmpc_controller",
@@ -318,7 +318,7 @@ class _OCP:
                  s: NMPCSettings, torque_limit: float, pressure_rating: float, floor: float):
         # fatrop takes the initial state as a constraint of stage 0; the others fix z_0 by its bounds
         self.init_constraint = s.solver == "fatrop"
-        self.pm, self.N, self.Ts = pm, N, Ts
+        self.pm, self.N, self.Ts, self.substeps, self.hold_excess = pm, N, Ts, substeps, s.hold_excess
         nz, nv, npar = pm.nz, self.NV, pm.model.p.numel()
         self.nz, self.npar = nz, npar
         F = pm.shooting_function(Ts, substeps, hold_excess=s.hold_excess)
@@ -337,6 +337,7 @@ class _OCP:
         iq = pm.index("flow")
         w, g, lbg, ubg, eq = [], [], [], [], []
         residuals, other = [], 0
+        shoot: list = []
         self.g_gap, self.g_path = [], []
         sizes = [0]
 
@@ -354,7 +355,9 @@ class _OCP:
         self.g_init = add((Z[0] - z_init) / self.zscale, 0.0, 0.0, True) if self.init_constraint else np.arange(0)
         for k in range(N):
             w += [Zs[k], Vs[k]]
-            self.g_gap.append(add((Z[k + 1] - F(Z[k], V[k][:2], p_model)) / self.zscale, 0.0, 0.0, True))
+            # the gap through a placeholder of the shooting map's value (RTIStep linearises it apart)
+            shoot.append(ca.SX.sym(f"F{k}", nz))
+            self.g_gap.append(add((Z[k + 1] - shoot[k]) / self.zscale, 0.0, 0.0, True))
             if k >= 1:
                 y = sig(Z[k], p_model)
                 bit, td, demand = y[0], y[1], y[2]
@@ -382,7 +385,10 @@ class _OCP:
         self.x = x
         self.p = ca.vertcat(z_init, p_model, target)
         self.f = ca.sumsqr(R) + other
-        self.g = ca.vertcat(*g)
+        # g_shoot: the constraints with the shooting map's values as the symbols `shoot` (N of them, nz each)
+        self.g_shoot, self.shoot = ca.vertcat(*g), ca.vertcat(*shoot)
+        self.g = ca.substitute(self.g_shoot, self.shoot, ca.vertcat(*[F(Z[k], V[k][:2], p_model) for k in range(N)]))
+        self.Z, self.V, self.p_model = Z, V, p_model
         self.lbg, self.ubg = np.concatenate(lbg), np.concatenate(ubg)
         self.equality = eq
         self.nx = int(x.numel())
@@ -445,7 +451,7 @@ class _OCP:
                     print_status=False)
         solver = ca.nlpsol(f"nmpc_{s.solver}", "sqpmethod", nlp, opts)
         if s.solver == "rti":
-            self.rti = RTIStep(solver, self.g.numel(), s.qpsol, qp_opts)
+            self.rti = RTIStep(self, solver, s.qpsol, qp_opts)
         return solver
 
 
@@ -454,32 +460,84 @@ class RTIStep:
 
     ``sqpmethod`` (max_iter 1, no line search) linearises at the guess, solves one QP, takes the full step and then
     linearises again at the new point to test convergence -- a second evaluation of the constraint Jacobian that
-    an RTI step throws away -- and copies its work vectors around the QP.  Here the linearisation is one call of
-    ``sqpmethod``'s own functions (``nlp_jac_fg``, ``nlp_hess_l``: ``x, p -> g, dg/dx, df/dx, H_GN``) and the QP
+    an RTI step throws away -- and copies its work vectors around the QP.  Here the step is one linearisation and
     the same ``conic`` with the same options:
 
         min_dx  1/2 dx' H dx + grad_f' dx   s.t.  lbg - g <= J dx <= ubg - g,  lbx - x <= dx <= ubx - x
 
-    and ``x+ = x + dx``, the multipliers the QP's (the full step).  ``tests/test_mpc.py`` checks that the step
-    equals ``sqpmethod``'s (1e-9 relative) along a closed loop.
+    and ``x+ = x + dx``, the multipliers the QP's (the full step).
+
+    The linearisation is one CasADi Function, ``rti_linearise: (x, p) -> (g, J, grad_f, H)``: the shooting map
+    with its Jacobians over the N intervals (:meth:`PredictionModel.shooting_sensitivity`, a compiled RK4
+    substep mapped over the intervals) feeds a small SX function that assembles the constraints, their Jacobian
+    and the cost's gradient with the map's values and Jacobians in place of the symbolic map (``_OCP.g_shoot``);
+    ``H`` is ``sqpmethod``'s own Gauss-Newton Hessian (``nlp_hess_l``).  ``sqpmethod``'s ``nlp_jac_fg`` -- the
+    whole Jacobian differentiated through the unrolled RK4 steps, 383 k instructions in the virtual machine -- is
+    not called.  ``tests/test_mpc.py`` checks that the step equals ``sqpmethod``'s to rounding along a closed loop.
     """
 
-    def __init__(self, solver: ca.Function, ng: int, qpsol: str, qp_opts: dict):
-        x = ca.MX.sym("x", solver.size1_in("x0"))
-        p = ca.MX.sym("p", solver.size1_in("p"))
-        jac_fg, hess_l = solver.get_function("nlp_jac_fg"), solver.get_function("nlp_hess_l")
-        _, grad, g, jac = jac_fg(x, p)
-        hess = hess_l(x, p, 1.0, ca.DM.zeros(ng))       # Gauss-Newton: the constraints' multipliers do not enter
+    def __init__(self, ocp: "_OCP", solver: ca.Function, qpsol: str, qp_opts: dict):
+        N, nz = ocp.N, ocp.nz
+        hess_l = solver.get_function("nlp_hess_l")
+        dF = compiled(ocp.pm.shooting_sensitivity(ocp.Ts, ocp.substeps, ocp.hold_excess).map(N))
+        F = ocp.pm.shooting_function(ocp.Ts, ocp.substeps, ocp.hold_excess)
+        assemble = self._assembly(ocp, F.sparsity_jac(0, 0), F.sparsity_jac(1, 0))
+        x = ca.MX.sym("x", ocp.nx)
+        p = ca.MX.sym("p", ocp.p.numel())
+        Z = ca.reshape(x[ocp.iz.ravel().tolist()], nz, N + 1) * ca.repmat(ca.DM(ocp.zscale), 1, N + 1)
+        V = ca.reshape(x[ocp.iv[:, :2].ravel().tolist()], 2, N) * ca.repmat(ca.DM(ocp.vscale[:2]), 1, N)
+        Fv, A, B = dF(Z[:, :N], V, p[nz:nz + ocp.npar])
+        g, jac, grad = assemble(x, p, Fv, A, B)
+        hess = hess_l(x, p, 1.0, ca.DM.zeros(ocp.g.numel()))   # Gauss-Newton: the constraints' multipliers do not enter
         self.linearise = ca.Function("rti_linearise", [x, p], [g, jac, grad, hess], ["x", "p"],
                                      ["g", "jac_g", "grad_f", "hess"])
-        self.qp = ca.conic("rti_qp", qpsol, {"h": hess_l.sparsity_out(0), "a": jac_fg.sparsity_out(3)}, qp_opts)
+        self.qp = ca.conic("rti_qp", qpsol, {"h": hess_l.sparsity_out(0), "a": assemble.sparsity_out(1)}, qp_opts)
+        self._wire()
+
+    def _wire(self) -> None:
+        """The linearisation called through CasADi's buffer on fixed numpy arrays: a Python call of a Function costs
+        30-80 us in conversions of its inputs and outputs.  (The QP is called plainly: through its buffer HPIPM's
+        interface returned another solution.)"""
+        lin = self.linearise
+        self._arrays = {name: np.zeros(lin.nnz_in(name)) for name in lin.name_in()}
+        self._arrays.update({name: np.zeros(lin.nnz_out(name)) for name in lin.name_out()})
+        self._lin_buffer, self._lin_eval = lin.buffer()
+        for i, name in enumerate(lin.name_in()):
+            self._lin_buffer.set_arg(i, memoryview(self._arrays[name]))
+        for i, name in enumerate(lin.name_out()):
+            self._lin_buffer.set_res(i, memoryview(self._arrays[name]))
+        self._sparsity = {name: lin.sparsity_out(name) for name in ("jac_g", "hess")}
+
+    @staticmethod
+    def _assembly(ocp: "_OCP", sp_z: ca.Sparsity, sp_v: ca.Sparsity) -> ca.Function:
+        """``(x, p, F (nz, N), A (nz, nz N), B (nz, 2 N)) -> (g, J, grad_f)``: the OCP's constraints with the shooting
+        map's values ``F``, and their Jacobian with the map's Jacobians ``A = dF/dz``, ``B = dF/dv`` (unscaled, on the
+        map's structural sparsity ``sp_z``, ``sp_v``: the QP keeps ``sqpmethod``'s sparsity)."""
+        N, nz = ocp.N, ocp.nz
+        Fv, A, B = ca.SX.sym("F", nz, N), ca.SX.sym("A", nz, nz * N), ca.SX.sym("B", nz, 2 * N)
+        rz, cz = sp_z.get_triplet()
+        rv, cv = sp_v.get_triplet()
+        linear = []
+        for k in range(N):
+            Ak = ca.SX(sp_z, ca.vertcat(*[A[i, k * nz + j] for i, j in zip(rz, cz)]))
+            Bk = ca.SX(sp_v, ca.vertcat(*[B[i, k * 2 + j] for i, j in zip(rv, cv)]))
+            linear.append(ca.mtimes(Ak, ocp.Z[k]) + ca.mtimes(Bk, ocp.V[k][:2]))    # the map's first-order part
+        g = ca.substitute(ocp.g_shoot, ocp.shoot, ca.vec(Fv))
+        jac = ca.jacobian(ca.substitute(ocp.g_shoot, ocp.shoot, ca.vertcat(*linear)), ocp.x)
+        return ca.Function("rti_assemble", [ocp.x, ocp.p, Fv, A, B], [g, jac, ca.gradient(ocp.f, ocp.x)],
+                           ["x", "p", "F", "A", "B"], ["g", "jac_g", "grad_f"])
 
     def __call__(self, x0: np.ndarray, p: np.ndarray, lbx: np.ndarray, ubx: np.ndarray, lbg: np.ndarray,
                  ubg: np.ndarray) -> tuple[bool, str, np.ndarray, np.ndarray, np.ndarray]:
         """``(ok, status, x+, lam_x, lam_g)`` from the guess ``x0`` (scaled variables, as the NLP's)."""
-        g, jac, grad, hess = self.linearise(x0, p)
-        g = g.full().ravel()
-        sol = self.qp(h=hess, g=grad, a=jac, lba=lbg - g, uba=ubg - g, lbx=lbx - x0, ubx=ubx - x0)
+        a = self._arrays
+        a["x"][:] = x0
+        a["p"][:] = p
+        self._lin_eval()
+        g = a["g"]
+        sol = self.qp(h=ca.DM(self._sparsity["hess"], a["hess"]), g=a["grad_f"],
+                      a=ca.DM(self._sparsity["jac_g"], a["jac_g"]), lba=lbg - g, uba=ubg - g, lbx=lbx - x0,
+                      ubx=ubx - x0)
         stats = self.qp.stats()
         # sqpmethod's status after its single iteration (its QP's failure flag is all it reads either)
         status = "Maximum_Iterations_Exceeded" if stats.get("success", False) else \
@@ -816,8 +874,9 @@ class NMPCController(Controller):
         if lbx is not None:
             V = np.clip(V, lbx[ocp.iv], ubx[ocp.iv])
         if "rollout" not in self._cache:
-            F = pm.shooting_function(Ts, self.substeps, hold_excess=self.settings.hold_excess)
-            self._cache["rollout"] = F.mapaccum("rollout", N)
+            # compiled, from one RK4 substep Function (the NLP's SX map to rounding): 0.7 ms less per step
+            F = pm.substep_shooting(Ts, self.substeps, hold_excess=self.settings.hold_excess)
+            self._cache["rollout"] = compiled(F.mapaccum("rollout", N))
         Z = np.empty((N + 1, ocp.nz))
         Z[0] = z0
         p_model = self._parameters(rock) if p_model is None else p_model

@@ -55,6 +55,23 @@ DISTURBANCE_ESTIMATE = "bit_torque_disturbance"
 RK4_STABILITY_MARGIN = 2.5
 
 
+def compiled(fn: ca.Function) -> ca.Function:
+    """``fn`` compiled with the system C compiler and cached on disk by a hash of its C source
+    (:func:`toolbox.radau.compiled`: once per machine, loaded in milliseconds afterwards); ``fn`` itself,
+    run in CasADi's virtual machine, when no compiler is found."""
+    from toolbox.radau import compiled as compile_cached, compiler_available
+    return compile_cached(fn) if compiler_available() else fn
+
+
+def _rk4(rhs, y, v, p, h):
+    """One classical RK4 step of ``y' = rhs(y, v, p)`` over ``h`` [s], ``v`` and ``p`` held."""
+    k1 = rhs(y, v, p)
+    k2 = rhs(y + 0.5 * h * k1, v, p)
+    k3 = rhs(y + 0.5 * h * k2, v, p)
+    k4 = rhs(y + h * k3, v, p)
+    return y + h / 6.0 * (k1 + 2 * k2 + 2 * k3 + k4)
+
+
 # ------------------------------------------------------------------------------------------------
 # The tabulated averaged law
 # ------------------------------------------------------------------------------------------------
@@ -373,33 +390,86 @@ class PredictionModel:
         if key not in self._cache:
             if not (math.isfinite(step) and step > 0 and substeps >= 1):
                 raise ValueError(f"step = {step!r} s, substeps = {substeps!r}: need step > 0 and substeps >= 1")
-            z = ca.SX.sym("z", self.nz)
-            v = ca.SX.sym("v", 2)
-            p = ca.SX.sym("p", self.model.p.numel())
-            if hold:
-                m = self.split_model
-                f = m.ode_function()
-                P = {name: p[i] for i, name in enumerate(m.parameter_names)}
-                excess = self.table.excess_expr(z[self.model.state_index("bit_speed")], z[self.nx + 1], P)
-
-                def rhs(zz, vv, pp):
-                    u = ca.SX.zeros(m.nu)
-                    u[m.input_index("speed_reference")] = zz[self.nx]
-                    # the excess brakes the bit; the estimated disturbance (the last parameter) adds to it
-                    u[m.input_index("bit_torque_disturbance")] = pp[-1] - excess
-                    return ca.vertcat(f(zz[:self.nx], u, pp[:-1]), vv)
-            else:
-                rhs = self.augmented_rhs()
-            h = step / substeps
-            zk = z
+            start, rhs = self._held_stages(hold)
+            z, v, p = start.sx_in(0), ca.SX.sym("v", 2), start.sx_in(1)
+            y = start(z, p)[0]
             for _ in range(substeps):
-                k1 = rhs(zk, v, p)
-                k2 = rhs(zk + 0.5 * h * k1, v, p)
-                k3 = rhs(zk + 0.5 * h * k2, v, p)
-                k4 = rhs(zk + h * k3, v, p)
-                zk = zk + h / 6.0 * (k1 + 2 * k2 + 2 * k3 + k4)
-            self._cache[key] = ca.Function("F", [z, v, p], [zk], ["z", "v", "p"], ["z_next"])
+                y = _rk4(rhs, y, v, p, step / substeps)
+            self._cache[key] = ca.Function("F", [z, v, p], [y[:self.nz]], ["z", "v", "p"], ["z_next"])
         return self._cache[key]
+
+    def _held_stages(self, hold: bool) -> tuple[ca.Function, Any]:
+        """The shooting map in two pieces, ``start: (z, p) -> (y0, dy0/dz)`` and the right-hand side ``rhs(y, v, p)``
+        of ``y = [z; e]``: ``e`` the excess torque held over the interval (``e' = 0``; absent without ``hold``)."""
+        z = ca.SX.sym("z", self.nz)
+        p = ca.SX.sym("p", self.model.p.numel())
+        if not hold:
+            start = ca.Function("start", [z, p], [z, ca.SX.eye(self.nz)], ["z", "p"], ["y0", "dy0_dz"])
+            return start, self.augmented_rhs()
+        m = self.split_model
+        f = m.ode_function()
+        P = {name: p[i] for i, name in enumerate(m.parameter_names)}
+        excess = self.table.excess_expr(z[self.model.state_index("bit_speed")], z[self.nx + 1], P)
+        y0 = ca.vertcat(z, excess)
+        start = ca.Function("start", [z, p], [y0, ca.jacobian(y0, z)], ["z", "p"], ["y0", "dy0_dz"])
+
+        def rhs(yy, vv, pp):
+            u = ca.SX.zeros(m.nu)
+            u[m.input_index("speed_reference")] = yy[self.nx]
+            # the excess brakes the bit; the estimated disturbance (the last parameter) adds to it
+            u[m.input_index("bit_torque_disturbance")] = pp[-1] - yy[self.nz]
+            return ca.vertcat(f(yy[:self.nx], u, pp[:-1]), vv, 0)
+        return start, rhs
+
+    def shooting_sensitivity(self, step: float, substeps: int, hold_excess: bool = False) -> ca.Function:
+        """``(z, v, p) -> (z_next, dz_next/dz, dz_next/dv)``: :meth:`shooting_function` with its Jacobians, for a
+        real-time iteration's linearisation (``z`` (nz, 1), ``v`` (2, 1); mappable over the intervals).
+
+        Built from one RK4 substep carrying its sensitivities (``Y+ = A Y``, ``W+ = A W + B`` with ``A, B``
+        the substep's Jacobians), called ``substeps`` times with the substep ``h`` as an input: about 1.4 k
+        instructions for the pendulum's kernel, against 9.7 k for the unrolled interval's Jacobian, so that
+        ``compiled(dF.map(N))`` (:func:`compiled`) compiles in about a second.  It gives the symbolic Jacobian
+        of :meth:`shooting_function` to rounding (the chain rule taken in another order).
+        """
+        return self._interval(step, substeps, hold_excess, True)
+
+    def substep_shooting(self, step: float, substeps: int, hold_excess: bool = False) -> ca.Function:
+        """``(z, v, p) -> z_next``: :meth:`shooting_function` as one RK4 substep Function called ``substeps`` times
+        (as :meth:`shooting_sensitivity`, without the Jacobians): the same map to rounding, small to compile."""
+        return self._interval(step, substeps, hold_excess, False)
+
+    def _interval(self, step: float, substeps: int, hold_excess: bool, sensitivities: bool):
+        hold = bool(hold_excess) and self.table is not None
+        key = ("interval", float(step), int(substeps), hold, bool(sensitivities))
+        if key in self._cache:
+            return self._cache[key]
+        if not (math.isfinite(step) and step > 0 and substeps >= 1):
+            raise ValueError(f"step = {step!r} s, substeps = {substeps!r}: need step > 0 and substeps >= 1")
+        start, rhs = self._held_stages(hold)
+        ny = self.nz + (1 if hold else 0)
+        y, v, p, h = ca.SX.sym("y", ny), ca.SX.sym("v", 2), start.sx_in(1), ca.SX.sym("h")
+        y1 = _rk4(rhs, y, v, p, h)
+        if sensitivities:
+            Y, W = ca.SX.sym("Y", ny, self.nz), ca.SX.sym("W", ny, 2)
+            A, B = ca.jacobian(y1, y), ca.jacobian(y1, v)
+            kernel = ca.Function("rk4_sensitivity", [y, Y, W, v, p, h], [y1, ca.mtimes(A, Y), ca.mtimes(A, W) + B])
+        else:
+            kernel = ca.Function("rk4_substep", [y, v, p, h], [y1])
+        z, vv, pp = ca.MX.sym("z", self.nz), ca.MX.sym("v", 2), ca.MX.sym("p", p.numel())
+        yk, Yk = start(z, pp)
+        Wk = ca.MX.zeros(ny, 2)
+        for _ in range(substeps):
+            if sensitivities:
+                yk, Yk, Wk = kernel(yk, Yk, Wk, vv, pp, step / substeps)
+            else:
+                yk = kernel(yk, vv, pp, step / substeps)
+        if sensitivities:
+            fn = ca.Function("dF", [z, vv, pp], [yk[:self.nz], Yk[:self.nz, :], Wk[:self.nz, :]], ["z", "v", "p"],
+                             ["z_next", "dz_dz", "dz_dv"])
+        else:
+            fn = ca.Function("F_substeps", [z, vv, pp], [yk[:self.nz]], ["z", "v", "p"], ["z_next"])
+        self._cache[key] = fn
+        return fn
 
     def stable_substeps(self, step: float, speeds=(0.0, 0.5, 2.0, 10.0, 25.0), rock_factor: float = 2.0,
                         max_flow: float = 0.0) -> int:
