@@ -69,6 +69,11 @@ SOLVERS = ("ipopt", "rti", "sqp", "fatrop")
 FLOW_SNAP = 1e-4
 QP_SOLVERS = ("qrqp", "osqp", "hpipm")
 
+#: The clocks a solve's budget can be measured on (``NMPCSettings.budget_clock``): the process's CPU time or the wall.
+CLOCKS = {"cpu": time.process_time, "wall": time.perf_counter}
+#: IPOPT's return status when it stopped at its time limit, per clock.
+_IPOPT_TIME_OUT = {"cpu": "Maximum_CpuTime_Exceeded", "wall": "Maximum_WallTime_Exceeded"}
+
 
 @dataclass(frozen=True)
 class NMPCSettings:
@@ -106,8 +111,17 @@ class NMPCSettings:
     tolerance : float
         Convergence tolerance of ``ipopt``/``fatrop``/``sqp`` (default 1e-6, on the scaled NLP).
     time_budget : float or None
-        Wall-time budget of one solve [s]; ``None``: one controller sample.  A slower solve is a time-out
-        and falls back (its command would arrive too late on a rig).
+        Budget of one solve [s] on the ``budget_clock``; ``None``: one controller sample.  A slower solve is a
+        time-out and falls back (its command would arrive too late on a rig).
+    budget_clock : {"cpu", "wall"}
+        The clock the budget is measured on.  ``cpu`` (default): the process's CPU time
+        (``time.process_time``; IPOPT's ``max_cpu_time``) -- what the solve costs on a dedicated core, the same
+        whatever else runs on the machine, so a simulated benchmark's verdicts do not change with the load (on
+        the shared 2-core machine wall-time budgets gave 893 time-outs from load alone in one study,
+        docs/robustness.md).  ``wall``: elapsed time (``time.perf_counter``; IPOPT's ``max_wall_time``) -- the
+        real deadline of a rig or a hardware-in-the-loop run, where the controller has its core.  The CPU time
+        sums the process's threads: with a multi-threaded linear solver or BLAS it exceeds the wall time of a
+        dedicated multi-core machine (the solvers here -- MUMPS sequential, HPIPM, qrqp, OSQP -- run on one thread).
     substeps : int or None
         RK4 substeps per shooting interval; ``None``: enough for ``h |lambda_max| <= 2.5`` at
         ``stiffness_rock_factor`` (the bit-rock law near zero speed is the stiff part).
@@ -167,6 +181,7 @@ class NMPCSettings:
     max_iter: int = 100
     tolerance: float = 1e-6
     time_budget: float | None = None
+    budget_clock: str = "cpu"
     substeps: int | None = None
     stiffness_rock_factor: float = 1.5
     hold_excess: bool = True
@@ -209,6 +224,8 @@ class NMPCSettings:
             raise ValueError(f"max_iter = {self.max_iter!r}: must be an integer >= 1")
         if self.substeps is not None and not (isinstance(self.substeps, int) and self.substeps >= 1):
             raise ValueError(f"substeps = {self.substeps!r}: must be None or an integer >= 1")
+        if self.budget_clock not in CLOCKS:
+            raise ValueError(f"budget_clock = {self.budget_clock!r}: must be one of {', '.join(CLOCKS)}")
         if self.time_budget is not None and not (math.isfinite(self.time_budget) and self.time_budget > 0):
             raise ValueError(f"time_budget = {self.time_budget!r} s: must be None or finite and > 0")
         if self.min_flow is not None and not (math.isfinite(self.min_flow) and self.min_flow >= 0):
@@ -230,11 +247,15 @@ class StepRecord:
     solver_status : str
         The solver's return status (or why it did not run).
     solve_time : float
-        Wall time of the solve [s] (NaN when it did not run).
+        Time of the solve [s] on the budget's clock (NaN when it did not run).
     iterations : int
         Solver iterations (-1 when it did not run).
     reason : str
         Why the step fell back (empty when ok).
+    clock : str
+        The budget's clock, ``"cpu"`` or ``"wall"`` (:attr:`NMPCSettings.budget_clock`).
+    wall_time : float
+        Wall time of the solve [s] (NaN when it did not run), whatever the clock.
     """
 
     t: float
@@ -243,6 +264,8 @@ class StepRecord:
     solve_time: float
     iterations: int
     reason: str = ""
+    clock: str = "cpu"
+    wall_time: float = math.nan
 
 
 # ------------------------------------------------------------------------------------------------
@@ -423,7 +446,8 @@ class _OCP:
             ipopt = {"print_level": 0, "sb": "yes", "max_iter": s.max_iter, "tol": s.tolerance,
                      "acceptable_tol": 1e-4, "warm_start_init_point": "yes",
                      "warm_start_bound_push": 1e-6, "warm_start_mult_bound_push": 1e-6,
-                     "mu_init": 1e-3, "max_wall_time": float(budget), "linear_solver": "mumps"}
+                     "mu_init": 1e-3, "linear_solver": "mumps",
+                     ("max_cpu_time" if s.budget_clock == "cpu" else "max_wall_time"): float(budget)}
             opts = dict(common, ipopt=ipopt)
             return ca.nlpsol("nmpc_ipopt", "ipopt", nlp, opts)
         if s.solver == "fatrop":
@@ -693,6 +717,7 @@ class NMPCController(Controller):
             fixed.append(np.array([(r1 - r) / Ts, (q1 - q) / Ts]))
             r, q = r1, q1
         reason, status_text, solve_time, iterations = "", "not run", math.nan, -1
+        self._wall_time = math.nan
         cmd_ref = cmd_flow = None
         z0 = None
         if estimate is None:
@@ -717,10 +742,11 @@ class NMPCController(Controller):
             try:
                 ok, status_text, solve_time, iterations, sol = self._solve(z0, fixed, targets, t, rock_factor=rock)
                 if not ok:
-                    reason = (f"time-out: {status_text}" if status_text == "Maximum_WallTime_Exceeded"
+                    reason = (f"time-out: {status_text}" if status_text in _IPOPT_TIME_OUT.values()
                               else f"solver: {status_text}")
                 elif solve_time > self.budget:
-                    reason = f"time-out: {solve_time * 1e3:.1f} ms > {self.budget * 1e3:.0f} ms"
+                    reason = (f"time-out: {solve_time * 1e3:.1f} ms > {self.budget * 1e3:.0f} ms "
+                              f"({self.settings.budget_clock} time)")
                 else:
                     zc = sol[self.ocp.iz[d + 1]]
                     cmd_ref, cmd_flow = float(zc[self.pm.index("speed_reference")]), float(zc[self.pm.index("flow")])
@@ -747,7 +773,8 @@ class NMPCController(Controller):
             cmd_flow = None
         self._in_flight.append((cmd_ref, cmd_flow))
         self._last_flow_target = cmd_flow
-        self.log.append(StepRecord(t, status, status_text, solve_time, iterations, reason))
+        self.log.append(StepRecord(t, status, status_text, solve_time, iterations, reason, self.settings.budget_clock,
+                                   self._wall_time))
         return Command(speed_reference=cmd_ref, flow=cmd_flow, status=status,
                        solve_time=None if math.isnan(solve_time) else solve_time,
                        info={"solver_status": status_text, "iterations": iterations, "reason": reason})
@@ -929,7 +956,8 @@ class NMPCController(Controller):
         if lam_g is not None:
             args.update(lam_x0=lam_x, lam_g0=lam_g)
         iterations = 1 if (s.solver == "rti" and self._warm) else (s.max_iter if s.solver == "rti" else 1)
-        c0 = time.perf_counter()
+        clock = CLOCKS[s.budget_clock]
+        c0, self._wall0 = clock(), time.perf_counter()
         if s.solver == "rti" and self._warm and self.rti_step is not None:
             return self._rti_step(args, p_model, t, D, c0, record_plan)
         total_iter = 0
@@ -937,12 +965,13 @@ class NMPCController(Controller):
             sol = self.solver(**args)
             stats = self.solver.stats()
             total_iter += int(stats.get("iter_count", 0))
-            if s.solver != "rti" or time.perf_counter() - c0 > self.budget:
+            if s.solver != "rti" or clock() - c0 > self.budget:
                 break
             args.update(x0=sol["x"], lam_x0=sol["lam_x"], lam_g0=sol["lam_g"])
             if stats.get("return_status") == "Solve_Succeeded":
                 break
-        solve_time = time.perf_counter() - c0
+        solve_time = clock() - c0
+        self._wall_time = time.perf_counter() - self._wall0
         status = str(stats.get("return_status", "unknown"))
         x = np.asarray(sol["x"]).ravel() * D
         finite = bool(np.all(np.isfinite(x)))
@@ -984,7 +1013,8 @@ class NMPCController(Controller):
         """The warm RTI step (:class:`RTIStep`): the same iterate as one ``sqpmethod`` iteration, at less cost."""
         ok, status, xs, lam_x, lam_g = self.rti_step(args["x0"], args["p"], args["lbx"], args["ubx"], args["lbg"],
                                                      args["ubg"])
-        solve_time = time.perf_counter() - c0
+        solve_time = CLOCKS[self.settings.budget_clock]() - c0
+        self._wall_time = time.perf_counter() - self._wall0
         x = xs * D
         finite = bool(np.all(np.isfinite(x)))
         ok = ok and finite
@@ -1033,7 +1063,13 @@ class NMPCController(Controller):
                 "solve_time_max": float(np.max(times)) if times.size else None,
                 "iterations_median": float(np.median([r.iterations for r in self.log if r.iterations >= 0]))
                 if times.size else None,
-                "horizon_intervals": getattr(self, "N", None), "substeps": getattr(self, "substeps", None)}
+                "horizon_intervals": getattr(self, "N", None), "substeps": getattr(self, "substeps", None),
+                **self.time_budget}
+
+    @property
+    def time_budget(self) -> dict:
+        """The solve's budget: ``time_budget_s`` [s] (``None`` before ``reset``) and ``budget_clock``."""
+        return {"time_budget_s": getattr(self, "budget", None), "budget_clock": self.settings.budget_clock}
 
 
 _SOLVERS: dict = {}

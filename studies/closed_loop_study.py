@@ -327,6 +327,9 @@ def run_case(case: ClosedLoopCase, loop: ClosedLoop | None = None, progress: boo
     summary["controller"] = case.controller
     summary["estimator"] = case.estimator
     summary["moved_inputs"] = moved_inputs(result, controller, params, summary.get("window_start"))
+    budget = getattr(controller, "time_budget", None)
+    if isinstance(budget, dict):          # an NMPC's solve budget and the clock it is measured on
+        summary.update(budget)
     summary["design_model"], summary["plant_model"] = model_report(
         declared_models(controller, estimator), (case.config(), params), loop.model)
     ordered = {k: summary.get(k) for k in _KEY_ORDER}

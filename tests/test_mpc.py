@@ -233,3 +233,34 @@ def test_the_rti_step_is_sqpmethods_single_iteration(torsion):
     torsion.run(controller, 4.0, estimator=TRUTH, controller_every=10)
     assert len(diffs) >= 35 and max(diffs) <= 1e-9
     assert np.max(np.abs(commands)) <= 1e-9 * TARGET           # the speed reference sent [rad/s]
+
+
+def test_the_budget_is_measured_on_the_chosen_clock(torsion):
+    """A step that sleeps 0.15 s (beyond the 0.1 s budget) costs no CPU: on the default CPU clock it is no time-out,
+    on the wall clock every such step is one; each step records its clock and its wall time, the summary the clock."""
+    import time
+
+    counts = {}
+    for clock in ("cpu", "wall"):
+        controller = NMPCController(dataclasses.replace(RTI, budget_clock=clock), drive_flow=False)
+        reset = controller.reset
+
+        def sleepy_reset(context, controller=controller, reset=reset):
+            reset(context)
+            step = controller.ocp.rti
+
+            def call(*args):
+                time.sleep(0.15)
+                return step(*args)
+            controller.rti_step = call
+        controller.reset = sleepy_reset
+        torsion.run(controller, 1.0, estimator=TRUTH, controller_every=10)
+        warm = [r for r in controller.log[1:]]
+        assert len(warm) >= 8 and all(r.clock == clock for r in controller.log)
+        assert all(r.wall_time >= 0.15 for r in warm)
+        counts[clock] = controller.fallback_reasons.get("time-out", 0)
+        assert controller.summary()["budget_clock"] == clock and controller.summary()["time_budget_s"] == 0.1
+    assert counts["cpu"] == 0                       # the sleeping steps cost microseconds of CPU
+    assert counts["wall"] >= 8                      # every sleeping warm step is late on the wall
+    with pytest.raises(ValueError, match="budget_clock"):
+        NMPCSettings(budget_clock="gpu")
