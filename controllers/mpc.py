@@ -51,7 +51,7 @@ from toolbox.rig import DiscretePI, rate_limit
 
 from .base import Command, ControlContext, Controller, Estimate, Measurement
 from .prediction import (DISTURBANCE_ESTIMATE, PredictionModel, PressureTable, TableGrid,
-                         build_prediction_model, compiled)
+                         BufferedFunction, build_prediction_model, compiled)
 from .speed_control import softspeed_tuning
 
 __all__ = ["NMPCSettings", "NMPCController", "SoftSpeedFallback", "StepRecord", "nmpc_controller",
@@ -516,21 +516,10 @@ class RTIStep:
         self.linearise = ca.Function("rti_linearise", [x, p], [g, jac, grad, hess], ["x", "p"],
                                      ["g", "jac_g", "grad_f", "hess"])
         self.qp = ca.conic("rti_qp", qpsol, {"h": hess_l.sparsity_out(0), "a": assemble.sparsity_out(1)}, qp_opts)
-        self._wire()
-
-    def _wire(self) -> None:
-        """The linearisation called through CasADi's buffer on fixed numpy arrays: a Python call of a Function costs
-        30-80 us in conversions of its inputs and outputs.  (The QP is called plainly: through its buffer HPIPM's
-        interface returned another solution.)"""
-        lin = self.linearise
-        self._arrays = {name: np.zeros(lin.nnz_in(name)) for name in lin.name_in()}
-        self._arrays.update({name: np.zeros(lin.nnz_out(name)) for name in lin.name_out()})
-        self._lin_buffer, self._lin_eval = lin.buffer()
-        for i, name in enumerate(lin.name_in()):
-            self._lin_buffer.set_arg(i, memoryview(self._arrays[name]))
-        for i, name in enumerate(lin.name_out()):
-            self._lin_buffer.set_res(i, memoryview(self._arrays[name]))
-        self._sparsity = {name: lin.sparsity_out(name) for name in ("jac_g", "hess")}
+        # through its buffer (a plain call converts every input and output, 30-80 us a call).  The QP is called
+        # plainly: through a buffer, HPIPM's interface returned other solutions after some steps of a closed loop
+        self._linearise = BufferedFunction(self.linearise)
+        self._sparsity = {name: self.linearise.sparsity_out(name) for name in ("jac_g", "hess")}
 
     @staticmethod
     def _assembly(ocp: "_OCP", sp_z: ca.Sparsity, sp_v: ca.Sparsity) -> ca.Function:
@@ -554,14 +543,9 @@ class RTIStep:
     def __call__(self, x0: np.ndarray, p: np.ndarray, lbx: np.ndarray, ubx: np.ndarray, lbg: np.ndarray,
                  ubg: np.ndarray) -> tuple[bool, str, np.ndarray, np.ndarray, np.ndarray]:
         """``(ok, status, x+, lam_x, lam_g)`` from the guess ``x0`` (scaled variables, as the NLP's)."""
-        a = self._arrays
-        a["x"][:] = x0
-        a["p"][:] = p
-        self._lin_eval()
-        g = a["g"]
-        sol = self.qp(h=ca.DM(self._sparsity["hess"], a["hess"]), g=a["grad_f"],
-                      a=ca.DM(self._sparsity["jac_g"], a["jac_g"]), lba=lbg - g, uba=ubg - g, lbx=lbx - x0,
-                      ubx=ubx - x0)
+        g, jac, grad, hess = self._linearise(x0, p)
+        sol = self.qp(h=ca.DM(self._sparsity["hess"], hess), g=grad, a=ca.DM(self._sparsity["jac_g"], jac),
+                      lba=lbg - g, uba=ubg - g, lbx=lbx - x0, ubx=ubx - x0)
         stats = self.qp.stats()
         # sqpmethod's status after its single iteration (its QP's failure flag is all it reads either)
         status = "Maximum_Iterations_Exceeded" if stats.get("success", False) else \
@@ -903,11 +887,11 @@ class NMPCController(Controller):
         if "rollout" not in self._cache:
             # compiled, from one RK4 substep Function (the NLP's SX map to rounding): 0.7 ms less per step
             F = pm.substep_shooting(Ts, self.substeps, hold_excess=self.settings.hold_excess)
-            self._cache["rollout"] = compiled(F.mapaccum("rollout", N))
+            self._cache["rollout"] = BufferedFunction(compiled(F.mapaccum("rollout", N)))
         Z = np.empty((N + 1, ocp.nz))
         Z[0] = z0
         p_model = self._parameters(rock) if p_model is None else p_model
-        Z[1:] = np.asarray(self._cache["rollout"](z0, V[:, :2].T, np.tile(p_model[:, None], N))).T
+        Z[1:] = self._cache["rollout"](z0, V[:, :2].T, np.tile(p_model[:, None], N))[0].reshape(N, ocp.nz)
         if not np.all(np.isfinite(Z)):
             Z = np.where(np.isfinite(Z), Z, z0 if Zprev is None else Zprev)
         w = np.empty(ocp.nx)

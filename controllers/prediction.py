@@ -40,7 +40,7 @@ from toolbox.closed_loop import Estimate
 from toolbox.model import ModelConfig, SymbolicModel, build_model, input_as_parameter
 from toolbox.parameters import PlantParameters
 
-__all__ = ["TableGrid", "BitTorqueTable", "bit_torque_table", "PressureTable", "PredictionModel",
+__all__ = ["TableGrid", "BitTorqueTable", "bit_torque_table", "PressureTable", "PredictionModel", "BufferedFunction",
            "build_prediction_model", "REQUIRED_ESTIMATES", "DISTURBANCE_ESTIMATE"]
 
 #: What the prediction model reads from an :class:`~toolbox.closed_loop.Estimate`, by name.
@@ -61,6 +61,31 @@ def compiled(fn: ca.Function) -> ca.Function:
     run in CasADi's virtual machine, when no compiler is found."""
     from toolbox.radau import compiled as compile_cached, compiler_available
     return compile_cached(fn) if compiler_available() else fn
+
+
+class BufferedFunction:
+    """A CasADi Function called through its buffer on fixed numpy arrays (one per input and output, nonzeros in
+    CasADi's column-major order): a plain Python call converts every input and output (30-80 us a call here).
+
+    ``f(*inputs)`` copies the inputs into place, evaluates and returns the outputs' arrays -- views that the next
+    call overwrites (copy what must outlive it).  Not thread-safe (one set of arrays)."""
+
+    def __init__(self, fn: ca.Function):
+        self.fn = fn
+        self.inputs = [np.zeros(fn.nnz_in(i)) for i in range(fn.n_in())]
+        self.outputs = [np.zeros(fn.nnz_out(i)) for i in range(fn.n_out())]
+        self._buffer, self._eval = fn.buffer()
+        for i, a in enumerate(self.inputs):
+            self._buffer.set_arg(i, memoryview(a))
+        for i, a in enumerate(self.outputs):
+            self._buffer.set_res(i, memoryview(a))
+
+    def __call__(self, *inputs) -> list[np.ndarray]:
+        for a, x in zip(self.inputs, inputs):
+            a[:] = np.ravel(x, order="F")
+        self._eval()
+        return self.outputs
+
 
 
 def _rk4(rhs, y, v, p, h):
