@@ -13,6 +13,14 @@ case, 220 kN at 12.57 rad/s from rest; the MPCs at 0.1 s with a 4 s horizon (N =
   times).  ``*_cpu_median_ms``: the process's CPU time per controller step, which the other jobs of a
   shared machine do not lengthen as they do the wall time.  ``load_average``: the machine's 1-min load
   at the start and the end (2 cores shared: times under load are longer than alone).
+* ``rti_breakdown``: where one warm RTI step's CPU time goes (medians over the RTI run's steps, ms):
+  ``step`` (the controller's whole step), ``rti_step`` (:class:`controllers.mpc.RTIStep`), within it
+  ``linearisation`` and ``qp`` (HPIPM; ``qp_iterations``), and around it ``bounds``, ``warm_start`` (the
+  roll-out), ``multipliers`` (their shift) and ``rest`` (the step minus all these: mirrors of the rig's
+  limiters, targets, the log).  ``linearisation`` and ``qp`` are re-timed after the run on the very arguments
+  of its warm steps, beside ``linearisation_jac_fg``: the same linearisation by ``sqpmethod``'s own functions
+  (``nlp_jac_fg`` and ``nlp_hess_l``, what RTIStep called before); ``linearisation_speedup`` their ratio.
+* ``controller_errors`` / ``fallback_reasons`` / ``budget_clock``: per NMPC run (check them before a time).
 * ``lmpc_median_ms``: :class:`controllers.linear_mpc.LinearMPC` (OSQP) per step.
 * ``ekf_median_us`` / ``mhe_median_ms``: one EKF update / one MHE solve beside the SoftSpeed-like PI.
 * ``do_mpc_median_ms``: do-mpc (an optional extra: ``pip install -e ".[bench]"``) on the same OCP: the
@@ -66,9 +74,15 @@ def run(duration: float = 30.0) -> dict:
     for solver, label in (("ipopt", "ipopt"), ("rti", "rti"), ("rti", "rti_sqpmethod")):
         c = NMPCController(NMPCSettings(solver=solver), drive_flow=False)
         cpu = _cpu_times(c)
+        parts = _part_times(c) if label == "rti" else None
         with _sqpmethod_steps(c, label == "rti_sqpmethod"):
             r = loop.run(c, duration, estimator=TRUTH, controller_every=10)
         runs[label] = (c, r)
+        report[f"nmpc_{label}_controller_errors"] = int(r.meta["counters"]["controller_errors"])
+        report[f"nmpc_{label}_fallback_reasons"] = dict(c.fallback_reasons)
+        report["budget_clock"] = c.settings.budget_clock
+        if parts is not None:
+            report["rti_breakdown"] = _breakdown(c, cpu, parts)
         t = _ms(_controller_times(r))
         report[f"nmpc_{label}_median_ms"] = t["median"]
         report[f"nmpc_{label}_p99_ms"] = t["p99"]
@@ -105,6 +119,69 @@ def run(duration: float = 30.0) -> dict:
     report["ipopt_speedup_vs_do_mpc"] = report["do_mpc_median_ms"] / report["nmpc_ipopt_median_ms"]
     report["do_mpc_version"] = do_mpc.__version__
     return _targets(report)
+
+
+def _part_times(controller) -> dict:
+    """The CPU time [s] of each call of the controller's step parts (bounds, roll-out, multipliers, the RTI step),
+    and the arguments of its warm RTI steps, filled during the run."""
+    parts: dict = {"bounds": [], "warm_start": [], "multipliers": [], "rti_step": [], "args": []}
+
+    def timed(fn, key):
+        def call(*args, **kwargs):
+            c0 = time.process_time()
+            try:
+                return fn(*args, **kwargs)
+            finally:
+                parts[key].append(time.process_time() - c0)
+        return call
+    for name, key in (("_bounds", "bounds"), ("_initial_guess", "warm_start"), ("_shifted_multipliers", "multipliers")):
+        setattr(controller, name, timed(getattr(controller, name), key))
+    reset = controller.reset
+
+    def reset_with_timed_step(context):
+        reset(context)
+        step = controller.ocp.rti
+        timed_step = timed(step, "rti_step")
+
+        def call(*args):
+            parts["args"].append([np.array(a, copy=True) for a in args])
+            return timed_step(*args)
+        controller.rti_step = call
+    controller.reset = reset_with_timed_step
+    return parts
+
+
+def _breakdown(controller, cpu: list, parts: dict) -> dict:
+    """Medians [ms] of the step's parts (module notes); the linearisation and the QP re-timed on the warm steps'
+    arguments, with ``sqpmethod``'s functions beside the RTIStep's linearisation."""
+    import casadi as ca
+    rti = controller.ocp.rti
+    jac_fg = controller.solver.get_function("nlp_jac_fg")
+    hess_l = controller.solver.get_function("nlp_hess_l")
+    zeros = ca.DM.zeros(controller.ocp.g.numel())
+    timings: dict = {"linearisation": [], "linearisation_jac_fg": [], "qp": []}
+    iterations = []
+    for x0, p, lbx, ubx, lbg, ubg in parts["args"][1:]:
+        c0 = time.process_time()
+        g, jac, grad, hess = (a.copy() for a in rti._linearise(x0, p))
+        c1 = time.process_time()
+        jac_fg(x0, p), hess_l(x0, p, 1.0, zeros)
+        c2 = time.process_time()
+        rti.qp(h=ca.DM(rti._sparsity["hess"], hess), g=grad, a=ca.DM(rti._sparsity["jac_g"], jac), lba=lbg - g,
+               uba=ubg - g, lbx=lbx - x0, ubx=ubx - x0)
+        c3 = time.process_time()
+        timings["linearisation"].append(c1 - c0)
+        timings["linearisation_jac_fg"].append(c2 - c1)
+        timings["qp"].append(c3 - c2)
+        iterations.append(rti.qp.stats().get("iter_count", -1))
+    out = {k: 1e3 * float(np.median(v[1:])) for k, v in parts.items() if k != "args"}
+    out.update({k: 1e3 * float(np.median(v)) for k, v in timings.items()})
+    out["step"] = 1e3 * float(np.median(cpu[2:]))
+    out["rest"] = out["step"] - sum(out[k] for k in ("rti_step", "bounds", "warm_start", "multipliers"))
+    out["qp_iterations"] = float(np.median(iterations))
+    out["linearisation_speedup"] = out["linearisation_jac_fg"] / out["linearisation"]
+    out["steps"] = len(parts["args"]) - 1
+    return out
 
 
 def _cpu_times(controller) -> list:
@@ -232,6 +309,17 @@ def format_report(r: dict) -> str:
                      + ("   (targets: median <= 3 ms, max <= 20 ms)" if solver == "rti" else ""))
     lines.append(f"  RTI via RTIStep against sqpmethod's single iteration: {r['rti_step_speedup']:.2f}x less wall time "
                  f"per step, {r['rti_step_cpu_speedup']:.2f}x less CPU")
+    errors = ", ".join(f"{s} {r[f'nmpc_{s}_controller_errors']}" for s in ("ipopt", "rti", "rti_sqpmethod"))
+    reasons = "; ".join(f"{s}: {r[f'nmpc_{s}_fallback_reasons'] or 'none'}" for s in ("ipopt", "rti", "rti_sqpmethod"))
+    lines.append(f"  controller errors: {errors}; fallback reasons: {reasons}; budget clock: {r['budget_clock']}")
+    b = r.get("rti_breakdown")
+    if b:
+        lines.append(f"  one warm RTI step, CPU medians over {b['steps']} steps: whole step {b['step']:.2f} ms = RTIStep "
+                     f"{b['rti_step']:.2f} (linearisation {b['linearisation']:.2f} + HPIPM QP {b['qp']:.2f}, "
+                     f"{b['qp_iterations']:.0f} iterations) + bounds {b['bounds']:.2f} + roll-out warm start "
+                     f"{b['warm_start']:.2f} + multipliers {b['multipliers']:.2f} + rest {b['rest']:.2f}")
+        lines.append(f"  the linearisation by sqpmethod's nlp_jac_fg + nlp_hess_l on the same points: "
+                     f"{b['linearisation_jac_fg']:.2f} ms ({b['linearisation_speedup']:.1f}x the fused one's time)")
     lines.append(f"  linear MPC (OSQP)  median {r['lmpc_median_ms']:.3f} ms   (target <= 0.3 ms)")
     lines.append(f"  EKF update         median {r['ekf_median_us']:.1f} us   (target <= 50 us)")
     if r.get("mhe_median_ms") is not None:
