@@ -803,10 +803,13 @@ class NMPCController(Controller):
         rig, Ts = self._ctx.rig, self.Ts
         r1 = rate_limit(r, min(max(target_r, 0.0), rig.drive.max_speed_reference), rig.drive.speed_reference_rate_limit,
                         Ts)
-        p = rig.pump
-        q1 = min(rate_limit(q, min(max(target_q, p.minimum_flow), p.max_flow), p.flow_rate_limit, Ts),
-                 self._ctx.rated_flow)
-        return r1, q1
+        return r1, self._propagate_flow(q, target_q)
+
+    def _propagate_flow(self, q: float, target_q: float) -> float:
+        """The flow one controller sample later under the pump's range and rate limits and the rated flow."""
+        p = self._ctx.rig.pump
+        return min(rate_limit(q, min(max(target_q, p.minimum_flow), p.max_flow), p.flow_rate_limit, self.Ts),
+                   self._ctx.rated_flow)
 
     def _advance_mirror(self, t: float, measurement: Measurement) -> None:
         if self._ref_now is None:                # first step: the drive's reference starts at the top drive's speed
@@ -839,21 +842,20 @@ class NMPCController(Controller):
         if self.drive_flow:             # (nmpc-speed: the held flow is fixed through its rates below)
             lbx[ocp.iz[1:, iq]] = np.minimum(self.q_min, q + qrate * n * Ts) - 1e-12
             ubx[ocp.iz[1:, iq]] = np.maximum(self.q_max, q - qrate * n * Ts) + 1e-12
-        for k in range(N):
-            iv = ocp.iv[k]
-            if k < d:
-                lbx[iv[:2]] = ubx[iv[:2]] = fixed[k]
-                lbx[iv[2]] = ubx[iv[2]] = 0.0
-            else:
-                lbx[iv[0]], ubx[iv[0]] = -rate, rate
-                if self.drive_flow:
-                    lbx[iv[1]], ubx[iv[1]] = -qrate, qrate
-                else:
-                    tq = self._ctx.flow_setpoint(self._t_last + k * Ts)
-                    _, q1 = self._propagate(r, q, r, tq)
-                    lbx[iv[1]] = ubx[iv[1]] = (q1 - q) / Ts
-                    q = q1
-                lbx[iv[2]], ubx[iv[2]] = 0.0, (0.0 if k == 0 else np.inf)
+        for k in range(d):                   # the commands in flight: fixed rates, no slack
+            lbx[ocp.iv[k, :2]] = ubx[ocp.iv[k, :2]] = fixed[k]
+        free = ocp.iv[d:]
+        lbx[free[:, 0]], ubx[free[:, 0]] = -rate, rate
+        if self.drive_flow:
+            lbx[free[:, 1]], ubx[free[:, 1]] = -qrate, qrate
+        else:                                # the flow the runner holds, rate-limited towards its set point
+            rates = np.empty(N - d)
+            for j, k in enumerate(range(d, N)):
+                q1 = self._propagate_flow(q, self._ctx.flow_setpoint(self._t_last + k * Ts))
+                rates[j], q = (q1 - q) / Ts, q1
+            lbx[free[:, 1]] = ubx[free[:, 1]] = rates
+        lbx[ocp.iv[:, 2]], ubx[ocp.iv[:, 2]] = 0.0, np.inf
+        ubx[ocp.iv[:max(d, 1), 2]] = 0.0     # no slack in flight nor at the first node
         return lbx, ubx
 
     def _initial_guess(self, z0: np.ndarray, fixed: list, targets: np.ndarray, rock: float,

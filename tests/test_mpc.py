@@ -205,10 +205,12 @@ def test_fatrop_and_sqp_agree_with_ipopt_on_one_plan(torsion):
 
 
 def test_the_rti_step_is_sqpmethods_single_iteration(torsion):
-    """The warm RTI step (controllers.mpc.RTIStep: one linearisation Function and the QP) takes the iterate
+    """The warm RTI step (controllers.mpc.RTIStep: one fused linearisation Function and the QP) takes the iterate
     ``sqpmethod`` takes with ``max_iter = 1`` -- at every warm step of a 4 s closed loop from rest (the start-up
     transient, where the plan moves most), compared on the same arguments.  Tolerance 1e-9 of the iterate's
-    largest entry: both solve the same QP with the same HPIPM options, so only rounding may differ (measured: 0)."""
+    largest entry: both solve a QP of the same sparsity with the same HPIPM options; the linearisations differ
+    only by rounding (the shooting map's Jacobian by the chain rule over RK4 substeps, not by AD through the
+    unrolled map: 3e-16 relative), which the QP may amplify by its conditioning (measured: 4e-15)."""
     controller = NMPCController(RTI, drive_flow=False)
     diffs, commands = [], []
 

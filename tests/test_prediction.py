@@ -196,3 +196,37 @@ def test_table_grid_is_validated_and_tables_are_reused():
     assert bit_torque_table("tucker-wang", TOOL, params, RATED) is bit_torque_table("tucker-wang", TOOL, params, RATED)
     with pytest.raises(ValueError):
         BitTorqueTable("tucker-wang", TOOL, params, 0.0)
+
+
+@pytest.mark.parametrize("tool", [None, TOOL], ids=["plain", "tool-held-excess"])
+def test_substep_shooting_and_its_sensitivities_are_the_shooting_map(tool):
+    """The RTI's pieces (issue 18): the shooting map from one RK4 substep Function called `substeps` times, and its
+    Jacobians by the chain rule over the substeps (compiled, mapped over intervals), against the unrolled SX map
+    and CasADi's AD of it -- with the paper's tool, the excess torque held over the interval.  Tolerance 1e-12 of
+    each output's largest entry: the same arithmetic in another order (measured <= 4e-16), and central finite
+    differences of the map agree with the Jacobian to 1e-6 (their truncation and rounding)."""
+    from controllers.prediction import compiled
+    params = seed001()
+    pm = build_prediction_model(params, tool=tool, max_flow=RATED if tool else None)
+    F = pm.shooting_function(0.1, 8, hold_excess=True)
+    z, v, p = ca.SX.sym("z", pm.nz), ca.SX.sym("v", 2), ca.SX.sym("p", pm.model.p.numel())
+    ad = ca.Function("ad", [z, v, p], [F(z, v, p), ca.jacobian(F(z, v, p), z), ca.jacobian(F(z, v, p), v)])
+    dF = compiled(pm.shooting_sensitivity(0.1, 8, hold_excess=True).map(3))
+    Fs = compiled(pm.substep_shooting(0.1, 8, hold_excess=True).map(3))
+    pv = pm.parameter_vector(1.2, disturbance=300.0)
+    zs = [np.r_[pm.equilibrium_guess(w, flow=0.02), w, 0.02] for w in (0.3, 5.0, 14.0)]
+    Z, V = np.column_stack(zs), np.array([[0.4, -0.2, 0.0], [1e-3, 0.0, -2e-3]])
+    out = [np.asarray(a) for a in dF(Z, V, pv)]
+    values = np.asarray(Fs(Z, V, pv))
+    for k in range(3):
+        ref = [np.asarray(a) for a in ad(Z[:, k], V[:, k], pv)]
+        got = [out[0][:, k], out[1][:, k * pm.nz:(k + 1) * pm.nz], out[2][:, 2 * k:2 * k + 2]]
+        for r, g in zip(ref, got):
+            assert np.max(np.abs(g - r.reshape(g.shape))) <= 1e-12 * np.max(np.abs(r))
+        assert np.max(np.abs(values[:, k] - ref[0].ravel())) <= 1e-12 * np.max(np.abs(ref[0]))
+        h = 1e-6 * np.maximum(np.abs(Z[:, k]), 1e-3)
+        for j in range(pm.nz):
+            e = np.zeros(pm.nz)
+            e[j] = h[j]
+            fd = (np.asarray(F(Z[:, k] + e, V[:, k], pv)) - np.asarray(F(Z[:, k] - e, V[:, k], pv))).ravel() / (2 * h[j])
+            assert np.allclose(fd, got[1][:, j], rtol=1e-6, atol=1e-6 * np.max(np.abs(got[1])))
