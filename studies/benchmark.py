@@ -110,6 +110,9 @@ def benchmark_case(payload: tuple) -> dict:
             "trace": {k: np.asarray(v, float).round(6) for k, v in trace.items()},
             "model": outcome.model_name, "controller_name": outcome.controller_name, "limits": r.meta.get("limits"),
             "design_model": outcome.summary.get("design_model"), "plant_model": outcome.summary.get("plant_model"),
+            # an NMPC's solve budget and the clock it was measured on (None for a strategy without one)
+            "time_budget": {k: outcome.summary[k] for k in ("time_budget_s", "budget_clock") if k in outcome.summary}
+            or None,
             **({} if record is None else {"draw": record})}
 
 
@@ -225,6 +228,8 @@ def _report(scenarios, strategies, results, sweep) -> dict:
             "headline": headline, "kpis": kpis, "limits": limits,
             "models": {s.name: {g.name: {k: results[(s.name, g.name)].get(k) for k in ("design_model", "plant_model")}
                                 for g in strategies} for s in scenarios},
+            "time_budgets": {s.name: {g.name: results[(s.name, g.name)].get("time_budget") for g in strategies}
+                             for s in scenarios},
             "success": {s: {g: v[0] for g, v in row.items()} for s, row in verdicts.items()},
             "failures": failures, "ran": sweep.ran, "skipped_done": sweep.skipped, "failed_runs": sweep.failed,
             "wall_time_s": sweep.wall_time_s}
