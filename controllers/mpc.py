@@ -51,7 +51,8 @@ from toolbox.rig import DiscretePI, rate_limit
 
 from .base import Command, ControlContext, Controller, Estimate, Measurement
 from .prediction import (DISTURBANCE_ESTIMATE, PredictionModel, PressureTable, TableGrid,
-                         BufferedFunction, build_prediction_model, compiled)
+                         BufferedFunction, build_prediction_model, compiled,
+                         compiler_available)
 from .speed_control import softspeed_tuning
 
 __all__ = ["NMPCSettings", "NMPCController", "SoftSpeedFallback", "StepRecord", "nmpc_controller",
@@ -475,6 +476,7 @@ class _OCP:
                     print_status=False)
         solver = ca.nlpsol(f"nmpc_{s.solver}", "sqpmethod", nlp, opts)
         if s.solver == "rti":
+            self.qp_opts = qp_opts
             self.rti = RTIStep(self, solver, s.qpsol, qp_opts)
         return solver
 
@@ -491,31 +493,38 @@ class RTIStep:
 
     and ``x+ = x + dx``, the multipliers the QP's (the full step).
 
-    The linearisation is one CasADi Function, ``rti_linearise: (x, p) -> (g, J, grad_f, H)``: the shooting map
-    with its Jacobians over the N intervals (:meth:`PredictionModel.shooting_sensitivity`, a compiled RK4
-    substep mapped over the intervals) feeds a small SX function that assembles the constraints, their Jacobian
-    and the cost's gradient with the map's values and Jacobians in place of the symbolic map (``_OCP.g_shoot``);
-    ``H`` is ``sqpmethod``'s own Gauss-Newton Hessian (``nlp_hess_l``).  ``sqpmethod``'s ``nlp_jac_fg`` -- the
-    whole Jacobian differentiated through the unrolled RK4 steps, 383 k instructions in the virtual machine -- is
+    The linearisation is one CasADi Function, ``rti_linearise: (x, p) -> (g, J, grad_f, H)``, called through its
+    buffer.  With a C compiler, the shooting map with its Jacobians over the N intervals
+    (:meth:`PredictionModel.shooting_sensitivity`: one RK4 substep kernel mapped over the intervals, compiled
+    once per machine and cached on disk) feeds a small SX function that assembles the constraints, their
+    Jacobian and the cost's gradient with the map's values and Jacobians in place of the symbolic map
+    (``_OCP.g_shoot``), and ``sqpmethod``'s ``nlp_jac_fg`` -- the whole Jacobian differentiated through the
+    unrolled RK4 steps, 383 k instructions in the virtual machine -- is not called (3.8x less time, measured by
+    ``stickslip bench mpc``).  Without a compiler it is ``nlp_jac_fg``.  ``H`` is ``sqpmethod``'s own Gauss-Newton
+    Hessian (``nlp_hess_l``).
     not called.  ``tests/test_mpc.py`` checks that the step equals ``sqpmethod``'s to rounding along a closed loop.
     """
 
     def __init__(self, ocp: "_OCP", solver: ca.Function, qpsol: str, qp_opts: dict):
         N, nz = ocp.N, ocp.nz
         hess_l = solver.get_function("nlp_hess_l")
-        dF = compiled(ocp.pm.shooting_sensitivity(ocp.Ts, ocp.substeps, ocp.hold_excess).map(N))
-        F = ocp.pm.shooting_function(ocp.Ts, ocp.substeps, ocp.hold_excess)
-        assemble = self._assembly(ocp, F.sparsity_jac(0, 0), F.sparsity_jac(1, 0))
+        if compiler_available():
+            dF = compiled(ocp.pm.shooting_sensitivity(ocp.Ts, ocp.substeps, ocp.hold_excess).map(N))
+            F = ocp.pm.shooting_function(ocp.Ts, ocp.substeps, ocp.hold_excess)
+            assemble = self._assembly(ocp, F.sparsity_jac(0, 0), F.sparsity_jac(1, 0))
         x = ca.MX.sym("x", ocp.nx)
         p = ca.MX.sym("p", ocp.p.numel())
-        Z = ca.reshape(x[ocp.iz.ravel().tolist()], nz, N + 1) * ca.repmat(ca.DM(ocp.zscale), 1, N + 1)
-        V = ca.reshape(x[ocp.iv[:, :2].ravel().tolist()], 2, N) * ca.repmat(ca.DM(ocp.vscale[:2]), 1, N)
-        Fv, A, B = dF(Z[:, :N], V, p[nz:nz + ocp.npar])
-        g, jac, grad = assemble(x, p, Fv, A, B)
+        if compiler_available():
+            Z = ca.reshape(x[ocp.iz.ravel().tolist()], nz, N + 1) * ca.repmat(ca.DM(ocp.zscale), 1, N + 1)
+            V = ca.reshape(x[ocp.iv[:, :2].ravel().tolist()], 2, N) * ca.repmat(ca.DM(ocp.vscale[:2]), 1, N)
+            Fv, A, B = dF(Z[:, :N], V, p[nz:nz + ocp.npar])
+            g, jac, grad = assemble(x, p, Fv, A, B)
+        else:       # the mapped kernel in the virtual machine (2.5 ms) is slower than sqpmethod's own Jacobian (1.6 ms)
+            _, grad, g, jac = solver.get_function("nlp_jac_fg")(x, p)
         hess = hess_l(x, p, 1.0, ca.DM.zeros(ocp.g.numel()))   # Gauss-Newton: the constraints' multipliers do not enter
         self.linearise = ca.Function("rti_linearise", [x, p], [g, jac, grad, hess], ["x", "p"],
                                      ["g", "jac_g", "grad_f", "hess"])
-        self.qp = ca.conic("rti_qp", qpsol, {"h": hess_l.sparsity_out(0), "a": assemble.sparsity_out(1)}, qp_opts)
+        self.qp = ca.conic("rti_qp", qpsol, {"h": hess_l.sparsity_out(0), "a": self.linearise.sparsity_out(1)}, qp_opts)
         # through its buffer (a plain call converts every input and output, 30-80 us a call).  The QP is called
         # plainly: through a buffer, HPIPM's interface returned other solutions after some steps of a closed loop
         self._linearise = BufferedFunction(self.linearise)

@@ -59,8 +59,14 @@ def compiled(fn: ca.Function) -> ca.Function:
     """``fn`` compiled with the system C compiler and cached on disk by a hash of its C source
     (:func:`toolbox.radau.compiled`: once per machine, loaded in milliseconds afterwards); ``fn`` itself,
     run in CasADi's virtual machine, when no compiler is found."""
-    from toolbox.radau import compiled as compile_cached, compiler_available
+    from toolbox.radau import compiled as compile_cached
     return compile_cached(fn) if compiler_available() else fn
+
+
+def compiler_available() -> bool:
+    """True when a C compiler is on the PATH (:func:`toolbox.radau.compiler_available`)."""
+    from toolbox.radau import compiler_available as available
+    return available()
 
 
 class BufferedFunction:

@@ -266,3 +266,31 @@ def test_the_budget_is_measured_on_the_chosen_clock(torsion):
     assert counts["wall"] >= 8                      # every sleeping warm step is late on the wall
     with pytest.raises(ValueError, match="budget_clock"):
         NMPCSettings(budget_clock="gpu")
+
+
+def test_without_a_compiler_the_rti_step_is_the_same(torsion, monkeypatch):
+    """Without a C compiler RTIStep linearises with sqpmethod's own Jacobian (the mapped kernel would run in the
+    virtual machine, slower): the same iterate at the warm steps of a 2 s closed loop (1e-9 of its largest entry,
+    as the comparison with sqpmethod)."""
+    import controllers.mpc as mpc
+
+    controller = NMPCController(RTI, drive_flow=False)
+    captured = []
+    reset = controller.reset
+
+    def spy_reset(context):
+        reset(context)
+        step = controller.ocp.rti
+
+        def call(*args):
+            captured.append([np.array(a, copy=True) for a in args])
+            return step(*args)
+        controller.rti_step = call
+    controller.reset = spy_reset
+    torsion.run(controller, 2.0, estimator=TRUTH, controller_every=10)
+    monkeypatch.setattr(mpc, "compiler_available", lambda: False)
+    plain = mpc.RTIStep(controller.ocp, controller.solver, "hpipm", controller.ocp.qp_opts)
+    assert len(captured) >= 15
+    for args in captured:
+        ref, out = controller.ocp.rti(*args)[2], plain(*args)[2]
+        assert np.max(np.abs(out - ref)) <= 1e-9 * max(1.0, np.max(np.abs(ref)))
