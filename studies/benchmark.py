@@ -205,6 +205,7 @@ def _report(scenarios, strategies, results, sweep) -> dict:
         headline.append({
             "scenario": s.name,
             "open_loop_ssi": next((ssi(g) for g in strategies if g.name == "open-loop"), None),
+            "open_loop_free": next((verdicts[s.name][g.name][0] for g in strategies if g.name == "open-loop"), None),
             "oscillator_only": {g.name: ssi(g) for g in osc},
             "controller_assisted": {g.name: ssi(g) for g in ctrl},
             "best_controller": None if best_ctrl is None else best_ctrl.name,
@@ -266,20 +267,28 @@ def _opening(report: dict) -> str:
     return text
 
 
+VERDICT_WORDS = "no stick-slip, no backward whirl or sustained contact, the bit at its set point"
+
+
+def _why_not(kpis: dict | None, ssi: float | None) -> str:
+    """'SSI 1.26: stick-slip' -- the SSI and the verdict's failing criteria (a run may fail with a low SSI)."""
+    failing = ", ".join((kpis or {}).get("verdict") or []) or "not free"
+    return f"SSI {_fmt(ssi)}: {failing}"
+
+
 def _scenario_opening(report: dict, scenario: str) -> str:
     kpis, ok = report["kpis"][scenario], report["success"][scenario]
     order = [g["name"] for g in report["strategies"]]
     oscillator = {g["name"] for g in report["strategies"] if g["controller"] in ("oscillator-only",)}
     ssi = {n: (kpis[n] or {}).get("ssi") for n in order}
     free = [n for n in order if ok[n]]
-    stuck = [f"{n} ({_fmt(ssi[n])})" for n in order if not ok[n]]
+    stuck = [f"{n} ({_why_not(kpis[n], ssi[n])})" for n in order if not ok[n]]
     if not free:
         best = min((n for n in order if ssi[n] is not None), key=lambda n: ssi[n], default=None)
-        return (f"On {scenario} no strategy is free of stick-slip (SSI < {report['free_ssi']} over the KPI window)"
+        return (f"On {scenario} no strategy is free by the verdict ({VERDICT_WORDS} over the KPI window)"
                 + ("." if best is None else f"; the lowest SSI is {_fmt(ssi[best])} ({best})."))
-    text = (f"On {scenario}, {len(free)} of {len(order)} strategies are free of stick-slip (SSI < "
-            f"{report['free_ssi']} over the KPI window): {_names(free)}" + (f"; {_names(stuck)} are not." if stuck
-                                                                              else "."))
+    text = (f"On {scenario}, {len(free)} of {len(order)} strategies are free by the verdict ({VERDICT_WORDS} "
+            f"over the KPI window): {_names(free)}" + (f"; {_names(stuck)} are not." if stuck else "."))
     refs = [n for n in order if n in oscillator and ssi[n] is not None] or [n for n in order if n == "open-loop"
                                                                              and ssi[n] is not None]
     assisted = [n for n in free if n not in oscillator and ssi[n] is not None]
@@ -329,7 +338,8 @@ def _markdown(report: dict) -> str:
         lines.append(f"- **{h['scenario']}**: open loop SSI {_fmt(h['open_loop_ssi'])}; oscillator only: {osc}; "
                      f"controller-assisted: {ctrl}. Best: {h['best_controller']} (SSI {_fmt(h['best_controller_ssi'])}). "
                      "Free by the verdict (no stick-slip, no backward whirl or contact, the bit at its set point): "
-                     + (", ".join(n for n, ok in {**h["oscillator_only_free"], **h["controller_free"]}.items() if ok)
+                     + (", ".join(n for n, ok in {"open-loop": h.get("open_loop_free"), **h["oscillator_only_free"],
+                                                  **h["controller_free"]}.items() if ok)
                         or "none") + ".")
     lines.append("")
     cols = ("ssi", "ssi_peak_to_mean", "stick_fraction_creep", "bit_speed_error", "max_bit_speed",

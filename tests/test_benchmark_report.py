@@ -13,7 +13,9 @@ def _report(ssi: dict, success: dict, scenarios=("startup-severe",)) -> dict:
                    "nmpc": "nmpc"}
     kpis = {n: {"ssi": v, "pump_energy_J": 16.2e6 if n == "oscillator-only" else 0.0,
                 "top_drive_energy_J": 2.64e6 if v > 0.2 else 2.23e6, "peak_surface_torque": 14.7e3 if v > 0.2 else 5.9e3,
-                "controller_time_median_ms": 29.4 if n == "nmpc" else 0.006} for n, v in ssi.items()}
+                "controller_time_median_ms": 29.4 if n == "nmpc" else 0.006,
+                "verdict": ["stick-slip"] if v >= 0.2 else [] if success[n] else ["backward whirl"]}
+            for n, v in ssi.items()}
     return {"free_ssi": 0.2, "scenarios": [{"name": s} for s in scenarios],
             "strategies": [{"name": n, "controller": controllers[n]} for n in ssi],
             "kpis": {s: kpis for s in scenarios}, "success": {s: dict(success) for s in scenarios}}
@@ -22,8 +24,9 @@ def _report(ssi: dict, success: dict, scenarios=("startup-severe",)) -> dict:
 def test_the_opening_names_the_free_strategies_the_ratio_and_the_cost():
     ssi = {"open-loop": 1.04, "oscillator-only": 1.03, "softspeed": 0.000219, "nmpc": 0.00288}
     text = _opening(_report(ssi, {n: v < 0.2 for n, v in ssi.items()}))
-    assert text.startswith("On startup-severe, 2 of 4 strategies are free of stick-slip (SSI < 0.2 over the KPI "
-                           "window): softspeed and nmpc; open-loop (1.04) and oscillator-only (1.03) are not.")
+    assert text.startswith("On startup-severe, 2 of 4 strategies are free by the verdict (no stick-slip, no backward "
+                           "whirl or sustained contact, the bit at its set point over the KPI window): softspeed and "
+                           "nmpc; open-loop (SSI 1.04: stick-slip) and oscillator-only (SSI 1.03: stick-slip) are not.")
     # 1.03 / 0.00288 = 358 -> 360; 1.03 / 0.000219 = 4703 -> 4700 (two significant digits)
     assert "Against the oscillator alone (oscillator-only, SSI 1.03) their SSI is 360 times lower (nmpc, 0.00288) " \
            "to 4700 times lower (softspeed, 0.000219)." in text
@@ -36,8 +39,9 @@ def test_the_opening_names_the_free_strategies_the_ratio_and_the_cost():
 def test_the_opening_says_when_nothing_is_free_and_counts_across_scenarios():
     ssi = {"open-loop": 1.04, "oscillator-only": 1.03}
     text = _opening(_report(ssi, {"open-loop": False, "oscillator-only": False}))
-    assert text == "On startup-severe no strategy is free of stick-slip (SSI < 0.2 over the KPI window); the lowest " \
-                   "SSI is 1.03 (oscillator-only)."
+    assert text == "On startup-severe no strategy is free by the verdict (no stick-slip, no backward whirl or " \
+                   "sustained contact, the bit at its set point over the KPI window); the lowest SSI is 1.03 " \
+                   "(oscillator-only)."
     ssi = {"open-loop": 1.04, "softspeed": 0.01}
     report = _report(ssi, {"open-loop": False, "softspeed": True}, scenarios=("startup-severe", "wob-step"))
     report["success"]["wob-step"]["softspeed"] = False
@@ -54,3 +58,10 @@ def test_heat_map_cells_read_apart():
     assert [_cell_text(v) for v in (0.0002, 0.003, 0.000219, 1.0354, 0.2)] == ["0.0002", "0.003", "0.00022", "1.04",
                                                                                 "0.2"]
     assert _cell_text(float("nan")) == "-"
+
+
+def test_a_low_ssi_that_whirls_backward_is_named_not_free_with_its_criterion():
+    # issue 16: SSI 0.0002 with the BHA rolling on the wall is not free; the opening says which criterion failed
+    ssi = {"open-loop": 1.04, "softspeed": 0.0002, "nmpc": 0.003}
+    text = _opening(_report(ssi, {"open-loop": False, "softspeed": False, "nmpc": True}))
+    assert ": nmpc; open-loop (SSI 1.04: stick-slip) and softspeed (SSI 0.0002: backward whirl) are not." in text
