@@ -43,7 +43,7 @@ from toolbox.model import ModelConfig, SymbolicModel, build_model
 from .base import ControlContext, Estimate, Estimator, Measurement
 
 __all__ = ["EKF", "MHE", "EstimatorModel", "estimator_model", "EstimationErrors", "estimate_errors",
-           "rock_factor_truth", "ROCK_FACTOR", "DISTURBANCE", "MEASURED"]
+           "rock_factor_truth", "ROCK_FACTOR", "DISTURBANCE", "FRICTION_SCALE", "MEASURED"]
 
 #: Name of the estimated parameter: the bit-torque scale ``b0(t) / b0_nominal`` (dimensionless).
 ROCK_FACTOR = "rock_factor"
@@ -51,6 +51,10 @@ ROCK_FACTOR = "rock_factor"
 #: Name of the estimated unmodelled torque on the bit [N m] (positive in the drilling direction): the builder's
 #: ``bit_torque_disturbance`` input, carried as a random-walk state (``EKF(disturbance=True)``).
 DISTURBANCE = "bit_torque_disturbance"
+
+#: Name of the estimated scale [-] on the design model's along-string contact friction (both friction factors times
+#: it; ``EKF(friction_scale=True)``): the friction factors' error, distributed over the string as the friction is.
+FRICTION_SCALE = "friction_scale"
 
 #: Surface measurements the estimators fuse every drive sample (the top-drive speed is a state,
 #: the surface torque a model output).
@@ -138,7 +142,7 @@ _MODEL_CACHE: dict = {}
 
 def estimator_model(string_elements: int = 1, bit_rock: str = "tucker-wang", sample_time: float = 0.01,
                     substeps: int = 4, delays: tuple[float, float] = (0.0, 0.0),
-                    disturbance: bool = False) -> EstimatorModel:
+                    disturbance: bool = False, lumped_friction=None, friction_scale: bool = False) -> EstimatorModel:
     """The estimator's model (cached: building it costs ~0.1 s).
 
     Parameters
@@ -162,17 +166,26 @@ def estimator_model(string_elements: int = 1, bit_rock: str = "tucker-wang", sam
         Carry the unmodelled bit torque ``bit_torque_disturbance`` [N m] as a last state (a random
         walk): the builder's input of that name (``ModelConfig(disturbance_input=True)``: a torque on
         the bottom node, positive in the drilling direction) with its symbol substituted by the state.
+    lumped_friction : toolbox.drillstring.LumpedFriction, optional
+        The design model's along-string contact friction on its nodes (``ModelConfig(lumped_friction=...)``;
+        toolbox/design_model.py).
+    friction_scale : bool
+        Carry ``friction_scale`` [-] as a last state (a random walk): both friction factors times it, substituted
+        in the model's expressions like the rock factor in ``b0`` (needs ``lumped_friction``).
 
     Returns
     -------
     EstimatorModel
     """
     key = (string_elements, bit_rock, float(sample_time), int(substeps), tuple(float(d) for d in delays),
-           bool(disturbance))
+           bool(disturbance), lumped_friction, bool(friction_scale))
+    if friction_scale and lumped_friction is None:
+        raise ValueError("friction_scale needs a model that carries the string's friction (lumped_friction)")
     if key in _MODEL_CACHE:
         return _MODEL_CACHE[key]
     model = build_model(ModelConfig(coupling="none", top_drive="torque", string_elements=string_elements,
-                                    bit_rock=bit_rock, disturbance_input=bool(disturbance)))
+                                    bit_rock=bit_rock, disturbance_input=bool(disturbance),
+                                    lumped_friction=lumped_friction))
     p = model.p
     b0 = p[model.parameter_names.index("b0")]
     rock = ca.SX.sym(ROCK_FACTOR)
@@ -188,6 +201,13 @@ def estimator_model(string_elements: int = 1, bit_rock: str = "tucker-wang", sam
         rhs, y = ca.substitute(rhs, model.u[i], dist), ca.substitute(y, model.u[i], dist)
         u = ca.vertcat(*[model.u[j] for j in range(model.nu) if j != i])
         extra, names = extra + [dist], names + (DISTURBANCE,)
+    if friction_scale:
+        # mu_k -> mu_k scale in every row: the friction (and the small axial drag) scales with it.
+        scale = ca.SX.sym(FRICTION_SCALE)
+        for name in ("friction_factor_cased", "friction_factor_open_hole"):
+            mu = p[model.parameter_names.index(name)]
+            rhs, y = ca.substitute(rhs, mu, mu * scale), ca.substitute(y, mu, mu * scale)
+        extra, names = extra + [scale], names + (FRICTION_SCALE,)
     xa = ca.vertcat(model.x, *extra)
     rhs_a = ca.vertcat(rhs, ca.SX.zeros(len(extra)))
     # Measurements: the top-drive speed (a state) and the surface torque (a model output), each
@@ -294,6 +314,17 @@ class EKF(Estimator):
     ----------
     string_elements : int
         N of the estimator's string model (default 1).
+    string_friction : bool, optional
+        The design model carries the basis string's along-string contact friction on its nodes
+        (:func:`toolbox.design_model.design_model`'s ``friction``).  Default (``None``): the coarse string
+        (N > 1) on a field basis, the pendulum never.
+    friction_scale : bool
+        Carry ``friction_scale`` [-], a random-walk scale on both friction factors of the design model's
+        along-string friction (default ``False``; only where the design model carries the friction), instead of
+        the bit-torque disturbance (the two, like the rock factor, are one direction at an operating point: the
+        default disturbance is then off, the rock factor held).  Its prior std and walk follow the disturbance's
+        derivation: ``disturbance_change`` (the issue's +-30 % spread of the friction factor) drifted through in
+        ``disturbance_time``.
     substeps : int
         RK4 steps per drive sample (default 4).
     speed_noise, torque_noise : float, optional
@@ -368,7 +399,12 @@ class EKF(Estimator):
                  gate_max_rejections: int = 5, inconsistency_inflation: float = 1.02,
                  open_gate_when_inconsistent: bool = True, buffer_time: float = 8.0,
                  delay_compensation: bool = True, record: bool = False, disturbance: bool | None = None,
-                 disturbance_change: float = 0.3, disturbance_time: float = 600.0):
+                 disturbance_change: float = 0.3, disturbance_time: float = 600.0,
+                 string_friction: bool | None = None, friction_scale: bool = False):
+        if string_friction not in (None, True, False) or friction_scale not in (True, False):
+            raise ValueError(f"string_friction = {string_friction!r}, friction_scale = {friction_scale!r}: "
+                             "string_friction must be true, false or unset, friction_scale true or false")
+        self.string_friction, self.friction_scale_option = string_friction, bool(friction_scale)
         if not (math.isfinite(disturbance_change) and disturbance_change >= 0
                 and math.isfinite(disturbance_time) and disturbance_time > 0):
             raise ValueError(f"disturbance_change = {disturbance_change!r}, disturbance_time = {disturbance_time!r}: "
@@ -430,17 +466,21 @@ class EKF(Estimator):
     def declare(self, basis: DesignBasis, bit_rock: str = "tucker-wang") -> DesignModel:
         """The design model this filter predicts with (``string_elements``: 1, the fitted pendulum of the basis;
         more, its coarse string: :func:`toolbox.design_model.design_model`)."""
-        return design_model(basis, self.string_elements, bit_rock, "torque")
+        return design_model(basis, self.string_elements, bit_rock, "torque", self.string_friction)
 
     def reset(self, context: ControlContext) -> None:
         ts = context.drive_sample_time
         delays = self.measurement_delays(context) if self.delay_compensation else (0.0, 0.0)
         self.design_model = dm = self.declare(context.design, context.config.bit_rock)
+        self.friction_scale = self.friction_scale_option and dm.config.lumped_friction is not None
         self.disturbance = self.carries_disturbance(context)
+        if self.disturbance and self.friction_scale:
+            raise ValueError("EKF: friction_scale and the bit-torque disturbance are one direction at an operating point "
+                             "(tests/test_string_friction.py): carry one (disturbance = false with friction_scale)")
         if self.rock_walk_option is None:
-            self.rock_walk = 0.0 if self.disturbance else 2e-4
+            self.rock_walk = 0.0 if self.disturbance or self.friction_scale else 2e-4
         self.em = em = estimator_model(self.string_elements, context.config.bit_rock, ts, self.substeps, delays,
-                                       self.disturbance)
+                                       self.disturbance, dm.config.lumped_friction, self.friction_scale)
         self.names = em.names
         self._rock = em.names.index(ROCK_FACTOR)
         self.torque_scale = self.design_torque(dm.params, context.config.bit_rock)
@@ -466,6 +506,8 @@ class EKF(Estimator):
         # Initial mean and covariance: the rest state, rock factor 1.
         x0 = np.zeros(n)
         x0[self._rock] = 1.0
+        if self.friction_scale:
+            x0[em.names.index(FRICTION_SCALE)] = 1.0
         std = np.array([self._initial_std(name) for name in self.names])
         self.x, self.P = x0, np.diag(std**2)
         self._P0_diag = std**2
@@ -503,9 +545,11 @@ class EKF(Estimator):
             return float(self.initial_std[name])
         if name == ROCK_FACTOR:
             # held at 1 while the disturbance carries the bit-torque error (not 0: the MHE factors P)
-            return 1e-4 if self.disturbance and self.rock_walk == 0.0 else 0.2
+            return 1e-4 if (self.disturbance or self.friction_scale) and self.rock_walk == 0.0 else 0.2
         if name == DISTURBANCE:
             return self.disturbance_change * self.torque_scale
+        if name == FRICTION_SCALE:
+            return self.disturbance_change
         if "twist" in name:
             return 0.005
         return 0.05
@@ -536,6 +580,8 @@ class EKF(Estimator):
                 q.append(self.rock_walk)
             elif name == DISTURBANCE:
                 q.append(self.disturbance_walk)
+            elif name == FRICTION_SCALE:
+                q.append(self.disturbance_change ** 2 / self.disturbance_time)
             else:  # pipe_speed_j ..., bit_speed: the string's nodes, top to bottom
                 q.append(self.bit_torque_psd / node_inertia[node] ** 2)
                 node += 1
@@ -618,6 +664,9 @@ class EKF(Estimator):
         # The rock factor is a positive scale: keep it in [0.05, 20] (reached only in the mismatched
         # start-up of an N = 10 plant, docs/estimation.md).
         x[self._rock] = min(max(x[self._rock], 0.05), 20.0)
+        if getattr(self, "friction_scale", False):
+            i = self.names.index(FRICTION_SCALE)
+            x[i] = min(max(x[i], 0.05), 5.0)
         return x
 
     def carries_disturbance(self, context: ControlContext) -> bool:
@@ -627,7 +676,7 @@ class EKF(Estimator):
         none: the rock factor alone."""
         if self.disturbance_option is not None:
             return self.disturbance_option
-        return bool(getattr(context.design, "field", False))
+        return bool(getattr(context.design, "field", False)) and not getattr(self, "friction_scale", False)
 
     @staticmethod
     def design_torque(params, bit_rock: str = "tucker-wang") -> float:

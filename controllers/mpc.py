@@ -50,7 +50,7 @@ from toolbox.design_model import DesignModel, design_model
 from toolbox.rig import DiscretePI, rate_limit
 
 from .base import Command, ControlContext, Controller, Estimate, Measurement
-from .prediction import (DISTURBANCE_ESTIMATE, PredictionModel, PressureTable, TableGrid,
+from .prediction import (DISTURBANCE_ESTIMATE, FRICTION_SCALE_ESTIMATE, PredictionModel, PressureTable, TableGrid,
                          build_prediction_model)
 from .speed_control import softspeed_tuning
 
@@ -120,6 +120,10 @@ class NMPCSettings:
         tabulated model at every stage.
     string_elements : int
         N of the prediction model's string (default 1, the paper's pendulum).
+    string_friction : bool or None
+        The prediction model carries the basis string's along-string contact friction on its nodes
+        (:func:`toolbox.design_model.design_model`'s ``friction``); ``None`` (default): the coarse string
+        (N > 1) on a field basis, the pendulum never.
     speed_window : (float, float)
         The driller's window of the speed reference [rad/s] (default 30-200 rpm).
     bit_speed_floor : float
@@ -171,6 +175,7 @@ class NMPCSettings:
     stiffness_rock_factor: float = 1.5
     hold_excess: bool = True
     string_elements: int = 1
+    string_friction: bool | None = None
     speed_window: tuple[float, float] = (30.0 * RPM, 200.0 * RPM)
     bit_speed_floor: float = 1.0
     min_flow: float | None = None
@@ -543,7 +548,7 @@ class NMPCController(Controller):
     def declare(self, basis: DesignBasis, bit_rock: str = "tucker-wang") -> DesignModel:
         """The design model this controller predicts with, from the design basis (``settings.string_elements``: 1,
         the fitted pendulum; more, the coarse string: :func:`toolbox.design_model.design_model`)."""
-        return design_model(basis, self.settings.string_elements, bit_rock, "speed-loop")
+        return design_model(basis, self.settings.string_elements, bit_rock, "speed-loop", self.settings.string_friction)
 
     def reset(self, context: ControlContext) -> None:
         s = self.settings
@@ -572,7 +577,8 @@ class NMPCController(Controller):
         self.design_model = dm = self.declare(context.design, context.config.bit_rock)
         self.pm = build_prediction_model(dm.params, context.config.bit_rock, context.tool,
                                          max_flow=max(context.rated_flow, 1e-3),
-                                         string_elements=dm.config.string_elements, grid=self.grid)
+                                         string_elements=dm.config.string_elements, grid=self.grid,
+                                         lumped_friction=dm.config.lumped_friction)
         self.substeps = s.substeps or self.pm.stable_substeps(Ts, rock_factor=s.stiffness_rock_factor,
                                                               max_flow=self.q_max)
         self.pressure = PressureTable(context.standpipe_pressure, pump.max_flow)
@@ -589,6 +595,7 @@ class NMPCController(Controller):
         self.ocp, self.solver = cached
         self.p_model = self.pm.parameter_vector(1.0)
         self._disturbance = 0.0       # [N m] the estimate's bit-torque disturbance of the current step
+        self._friction_scale = 1.0    # [-] the estimate's scale on the along-string friction of the current step
         self.kp = context.params["speed_loop_gain"]
         self.limit = context.params["motor_torque_limit"]
         self.fallback = SoftSpeedFallback(context, d, s.speed_window)
@@ -651,6 +658,8 @@ class NMPCController(Controller):
             rock = estimate["rock_factor"]
             # offset-free: an estimated torque on the bit, when the estimator carries one, is held over the horizon
             self._disturbance = estimate[DISTURBANCE_ESTIMATE] if DISTURBANCE_ESTIMATE in estimate.names else 0.0
+            # ... and a scale on the design model's along-string friction, when it carries one
+            self._friction_scale = estimate[FRICTION_SCALE_ESTIMATE] if FRICTION_SCALE_ESTIMATE in estimate.names else 1.0
             z0 = np.r_[x0, self._ref_now, measurement.flow]
             if not (np.all(np.isfinite(z0)) and math.isfinite(rock) and rock > 0 and math.isfinite(self._disturbance)):
                 reason = "non-finite estimate"
@@ -848,14 +857,17 @@ class NMPCController(Controller):
     def _parameters(self, rock_factor: float) -> np.ndarray:
         """``pm.parameter_vector(rock_factor, disturbance=d)`` with the step's bit-torque disturbance ``d`` [N m],
         without rebuilding the parameters' table at every step (the same numbers: the nominal vector with ``b0``
-        times the rock factor and the disturbance in its slot)."""
+        times the rock factor and the disturbance in its slot; both friction factors times the step's friction
+        scale, 1 unless the estimate carries one)."""
         if self._cache.get("p_model_of") is not self.pm:
             names = self.pm.model.parameter_names
             self._cache.update(p_model_of=self.pm, p_model=self.pm.parameter_vector(1.0), i_b0=names.index("b0"),
-                               i_d=names.index(DISTURBANCE_ESTIMATE))
+                               i_d=names.index(DISTURBANCE_ESTIMATE),
+                               i_mu=[names.index(n) for n in ("friction_factor_cased", "friction_factor_open_hole")])
         p = self._cache["p_model"].copy()
         p[self._cache["i_b0"]] *= float(rock_factor)
         p[self._cache["i_d"]] = self._disturbance
+        p[self._cache["i_mu"]] *= float(self._friction_scale)
         return p
 
     def _solve(self, z0, fixed, targets, t, rock_factor: float = 1.0, record_plan: bool = True):

@@ -41,7 +41,7 @@ from toolbox.model import ModelConfig, SymbolicModel, build_model, input_as_para
 from toolbox.parameters import PlantParameters
 
 __all__ = ["TableGrid", "BitTorqueTable", "bit_torque_table", "PressureTable", "PredictionModel",
-           "build_prediction_model", "REQUIRED_ESTIMATES", "DISTURBANCE_ESTIMATE"]
+           "build_prediction_model", "REQUIRED_ESTIMATES", "DISTURBANCE_ESTIMATE", "FRICTION_SCALE_ESTIMATE"]
 
 #: What the prediction model reads from an :class:`~toolbox.closed_loop.Estimate`, by name.
 REQUIRED_ESTIMATES = ("top_drive_speed", "twist", "bit_speed", "rock_factor")
@@ -50,6 +50,10 @@ REQUIRED_ESTIMATES = ("top_drive_speed", "twist", "bit_speed", "rock_factor")
 #: [N m] on the bit, positive in the drilling direction (the builder's ``bit_torque_disturbance``, made a
 #: parameter of the prediction model by :func:`toolbox.model.input_as_parameter`).  Absent: 0.
 DISTURBANCE_ESTIMATE = "bit_torque_disturbance"
+
+#: The estimate's scale [-] on the along-string friction factors (``controllers.estimation.FRICTION_SCALE``), held
+#: over the horizon on a prediction model that carries the friction.
+FRICTION_SCALE_ESTIMATE = "friction_scale"
 
 #: RK4 is stable on the negative real axis up to h |lambda| = 2.785; the substeps keep h |lambda| below this.
 RK4_STABILITY_MARGIN = 2.5
@@ -426,7 +430,9 @@ class PredictionModel:
 
     # -- states ---------------------------------------------------------------------------------------
     def equilibrium_guess(self, speed: float, rock_factor: float = 1.0, flow: float = 0.0) -> np.ndarray:
-        """A state of steady rotation at ``speed`` [rad/s]: twist from the bit torque, the loop's integral holding it."""
+        """A state of steady rotation at ``speed`` [rad/s]: twist from the bit torque, the loop's integral holding it
+        (and the string's contact friction where the model carries it: its ``string_friction_torque`` output, which
+        depends on the node speeds alone)."""
         values = self.params.as_dict()
         values["b0"] *= rock_factor
         if self.table is not None:
@@ -434,6 +440,11 @@ class PredictionModel:
         else:
             torque = float(bit_rock_torque(self.model.config.bit_rock, speed, values))
         x = np.zeros(self.nx)
+        if "string_friction_torque" in self.model.output_names:
+            rolling = self._fill(x.copy(), 0.0, speed, speed, 0.0)
+            u = self.model.default_input(values)
+            y = self.model.output_function()(rolling, u, self.parameter_vector(rock_factor))
+            torque += float(y[self.model.output_index("string_friction_torque")])
         return self._fill(x, total_twist=torque / values["torsional_stiffness"], bit_speed=speed,
                           top_drive_speed=speed, integral=torque)
 
@@ -496,7 +507,7 @@ class PredictionModel:
 
 def build_prediction_model(params: PlantParameters, bit_rock: str = "tucker-wang", tool: Any = None,
                            max_flow: float | None = None, string_elements: int = 1,
-                           grid: TableGrid | None = None) -> PredictionModel:
+                           grid: TableGrid | None = None, lumped_friction: Any = None) -> PredictionModel:
     """The NMPC's prediction model, from :func:`toolbox.model.build_model`.
 
     Parameters
@@ -511,16 +522,20 @@ def build_prediction_model(params: PlantParameters, bit_rock: str = "tucker-wang
     string_elements : int
         N lumped string elements (default 1, the paper's pendulum).
     grid : TableGrid, optional
+    lumped_friction : toolbox.drillstring.LumpedFriction, optional
+        The along-string contact friction on the lumped nodes (``ModelConfig.lumped_friction``: the design
+        model's, toolbox/design_model.py).
     """
     if tool is None:
         config = ModelConfig(coupling="none", bit_rock=bit_rock, string_elements=string_elements,
-                             top_drive="speed-loop", disturbance_input=True)
+                             top_drive="speed-loop", disturbance_input=True, lumped_friction=lumped_friction)
         return PredictionModel(input_as_parameter(build_model(config), DISTURBANCE_ESTIMATE), None, params)
     if max_flow is None:
         raise ValueError("a prediction model with a tool needs max_flow (the pump's rated flow, m^3/s)")
     table = bit_torque_table(bit_rock, tool, params, max_flow, grid)
     config = ModelConfig(coupling="none", bit_rock=bit_rock, string_elements=string_elements,
-                         top_drive="speed-loop", oscillator="tabulated", disturbance_input=True)
+                         top_drive="speed-loop", oscillator="tabulated", disturbance_input=True,
+                         lumped_friction=lumped_friction)
     split = dataclasses.replace(config, oscillator="off")
     model = input_as_parameter(build_model(config, bit_torque_law=table.torque_expr), DISTURBANCE_ESTIMATE)
     return PredictionModel(model, table, params, build_model(split))

@@ -18,9 +18,16 @@ Two reductions:
   basis string's pipe inertia, BHA inertia and series stiffness, and Rayleigh coefficients that give its
   first mode the string's material (stiffness-proportional) and mud (mass-proportional) damping ratios.
 
+Both carry the basis string's along-string contact friction when the basis is a string in its well
+(``DesignBasis.field``; the coarse string by default, the pendulum when asked: ``friction=True``): the
+field plant's soft-string normal forces of the nominal parameters, each row's friction handed to the
+two model nodes that bracket it along the compliance (``ModelConfig(lumped_friction=...)``,
+:func:`toolbox.drillstring.lumped_friction`), so that in steady rotation the model has the string's
+surface torque and its twist at every model node.
+
 Without a string in the basis the design model is the pendulum of the basis' lumped parameters.
-The steady, absolute part of the mud drag and the along-string contact friction are not in either
-model: the estimators carry a torque state for them (controllers/estimation.py).
+The steady, absolute part of the mud drag (and the friction where a model does not carry it) is not in
+the model: the estimators carry a torque state for it (controllers/estimation.py).
 """
 
 from __future__ import annotations
@@ -32,11 +39,11 @@ from dataclasses import dataclass
 import numpy as np
 
 from .design_basis import DesignBasis
-from .drillstring import chain_modes, chain_stiffness, string_chain
+from .drillstring import chain_modes, chain_stiffness, lumped_friction, string_chain
 from .model import ModelConfig, build_model, model_name
 from .parameters import PlantParameters
 
-__all__ = ["DesignModel", "fitted_pendulum", "coarse_string", "design_model", "model_equivalents",
+__all__ = ["DesignModel", "fitted_pendulum", "coarse_string", "design_model", "model_equivalents", "node_friction_capacity",
            "describe_model", "mismatch", "same_prediction_model", "DESIGN_MODELS", "TORSIONAL_PARAMETERS"]
 
 #: The design models by name (``string_elements = 1``: the fitted pendulum, ``> 1``: the coarse string).
@@ -53,6 +60,9 @@ _SHARED_PARAMETERS = ("b0", "b1", "b2", "b3", "stribeck_static", "stribeck_kinet
 _FIELD_PARAMETERS = ("friction_factor_cased", "friction_factor_open_hole", "static_friction_ratio",
                      "string_stribeck_velocity", "string_friction_velocity", "material_damping_ratio",
                      "mud_viscosity", "rate_of_penetration")
+#: ... and of a lumped string that carries a field string's contact friction (``lumped_friction``).
+_FRICTION_PARAMETERS = ("friction_factor_cased", "friction_factor_open_hole", "static_friction_ratio",
+                        "string_stribeck_velocity", "string_friction_velocity", "rate_of_penetration")
 
 
 @dataclass(frozen=True)
@@ -137,7 +147,9 @@ def model_equivalents(config: ModelConfig, params: PlantParameters) -> dict:
 
 
 def _used_parameters(config: ModelConfig) -> tuple[str, ...]:
-    return _SHARED_PARAMETERS + (_FIELD_PARAMETERS if config.string is not None else TORSIONAL_PARAMETERS)
+    if config.string is not None:
+        return _SHARED_PARAMETERS + _FIELD_PARAMETERS
+    return _SHARED_PARAMETERS + TORSIONAL_PARAMETERS + (_FRICTION_PARAMETERS if config.lumped_friction else ())
 
 
 _STATES: dict = {}
@@ -162,6 +174,7 @@ def describe_model(config: ModelConfig, params: PlantParameters, n_states: int |
             "string": None if config.string is None else config.string.name,
             "string_elements": config.string.discretise().n_elements if config.string is not None else
             config.string_elements,
+            "friction_string": None if config.lumped_friction is None else config.lumped_friction.string,
             "bit_rock": config.bit_rock, "equivalents": model_equivalents(config, params)}
 
 
@@ -196,7 +209,7 @@ def same_prediction_model(design: tuple[ModelConfig, PlantParameters],
     (dc, dp), (pc, pp) = design, plant
     same_structure = (dc.string is None) == (pc.string is None) and (
         dc.string_elements == pc.string_elements if dc.string is None else dc.string == pc.string) \
-        and dc.bit_rock == pc.bit_rock
+        and dc.bit_rock == pc.bit_rock and dc.lumped_friction == pc.lumped_friction
     if not same_structure:
         return False
     return all(float(dp[n]) == float(pp[n]) for n in _used_parameters(dc))
@@ -219,12 +232,47 @@ def _string_modes(basis: DesignBasis):
     return _series(k), float(omega[0]), float(zeta_mat[0]), float(zeta_mud[0]), el
 
 
-def fitted_pendulum(basis: DesignBasis, bit_rock: str = "tucker-wang", top_drive: str = "speed-loop") -> DesignModel:
+def node_friction_capacity(config: ModelConfig, params: PlantParameters) -> np.ndarray:
+    """The kinetic contact-friction torque ``(mu_cased N_cased + mu_open N_open) r`` [N m] a model's lumped friction
+    puts on each of its nodes (node 0 the top drive), shape (N + 1,); zeros without one.  At a speed past the Stribeck
+    drop each node's friction tends to it."""
+    out = np.zeros(config.string_elements + 1)
+    for j, r, cased, open_hole in (config.lumped_friction.groups if config.lumped_friction else ()):
+        out[j] += (params["friction_factor_cased"] * cased + params["friction_factor_open_hole"] * open_hole) * r
+    return out
+
+
+def _with_friction(dm: DesignModel, basis: DesignBasis, friction: bool | None) -> DesignModel:
+    """``dm`` carrying the basis string's contact friction (``friction``; ``None``: on a field basis)."""
+    if not (basis.field if friction is None else friction):
+        return dm
+    if basis.string is None:
+        raise ValueError("friction = True needs a design basis with a string (its well path and side forces)")
+    lumped = lumped_friction(basis.string, basis.params, dm.config.string_elements)
+    if not lumped.groups:            # a vertical well: no side force, no contact friction to carry
+        return dm
+    config = dataclasses.replace(dm.config, lumped_friction=lumped)
+    cap = node_friction_capacity(config, dm.params)
+    text = (f"; with the basis string's contact friction (soft string at the design WOB {basis.params['wob'] / 1e3:.4g} "
+            f"kN, nominal friction factors), each row handed to the two nodes that bracket it along the compliance: "
+            f"kinetic {cap.sum() / 1e3:.4g} kN m in all, per node (top drive first) "
+            f"{', '.join(f'{c / 1e3:.3g}' for c in cap)} kN m")
+    return dataclasses.replace(dm, name=dm.name + "-friction", derivation=dm.derivation + text, config=config)
+
+
+def fitted_pendulum(basis: DesignBasis, bit_rock: str = "tucker-wang", top_drive: str = "speed-loop",
+                    friction: bool = False) -> DesignModel:
     """The pendulum fitted to the basis string's first mode and static stiffness (module notes).
 
     Without a string: the pendulum of the basis' lumped parameters, as they are.  ``top_drive`` is the
-    strategy's (the NMPC's speed loop, the EKF's torque input).
+    strategy's (the NMPC's speed loop, the EKF's torque input).  ``friction``: carry the basis string's
+    contact friction (:func:`node_friction_capacity`; its share at the top on the top drive, the rest on the bit).
     """
+    dm = _fitted_pendulum(basis, bit_rock, top_drive)
+    return _with_friction(dm, basis, friction)
+
+
+def _fitted_pendulum(basis: DesignBasis, bit_rock: str, top_drive: str) -> DesignModel:
     config = ModelConfig(coupling="none", bit_rock=bit_rock, string_elements=1, top_drive=top_drive)
     if basis.string is None:
         return DesignModel("fitted-pendulum", config, basis.params,
@@ -244,10 +292,19 @@ def fitted_pendulum(basis: DesignBasis, bit_rock: str = "tucker-wang", top_drive
     return DesignModel("fitted-pendulum", config, params, text, _basis_text(basis))
 
 
-def coarse_string(basis: DesignBasis, n: int, bit_rock: str = "tucker-wang", top_drive: str = "speed-loop") -> DesignModel:
-    """The builder's uniform ``n``-element string with the basis string's inertias, stiffness and damping ratios."""
+def coarse_string(basis: DesignBasis, n: int, bit_rock: str = "tucker-wang", top_drive: str = "speed-loop",
+                  friction: bool | None = None) -> DesignModel:
+    """The builder's uniform ``n``-element string with the basis string's inertias, stiffness and damping ratios.
+
+    ``friction``: carry the basis string's contact friction on the nodes (:func:`node_friction_capacity`);
+    ``None`` (default): on a field basis (``basis.field``), where the plant has it.
+    """
     if not (isinstance(n, int) and n >= 2):
         raise ValueError(f"coarse_string: n = {n!r} elements: need an integer >= 2 (n = 1 is the fitted pendulum)")
+    return _with_friction(_coarse_string(basis, n, bit_rock, top_drive), basis, friction)
+
+
+def _coarse_string(basis: DesignBasis, n: int, bit_rock: str, top_drive: str) -> DesignModel:
     config = ModelConfig(coupling="none", bit_rock=bit_rock, string_elements=n, top_drive=top_drive)
     if basis.string is None:
         return DesignModel(f"coarse-string-N{n}", config, basis.params,
@@ -269,8 +326,12 @@ def coarse_string(basis: DesignBasis, n: int, bit_rock: str = "tucker-wang", top
 
 
 def design_model(basis: DesignBasis, string_elements: int = 1, bit_rock: str = "tucker-wang",
-                 top_drive: str = "speed-loop") -> DesignModel:
-    """The design model of ``string_elements`` (1: :func:`fitted_pendulum`, more: :func:`coarse_string`)."""
+                 top_drive: str = "speed-loop", friction: bool | None = None) -> DesignModel:
+    """The design model of ``string_elements`` (1: :func:`fitted_pendulum`, more: :func:`coarse_string`).
+
+    ``friction``: carry the basis string's contact friction; ``None``: each reduction's default (the coarse string
+    on a field basis, the pendulum never).
+    """
     if string_elements == 1:
-        return fitted_pendulum(basis, bit_rock, top_drive)
-    return coarse_string(basis, string_elements, bit_rock, top_drive)
+        return fitted_pendulum(basis, bit_rock, top_drive, bool(friction))
+    return coarse_string(basis, string_elements, bit_rock, top_drive, friction)

@@ -50,7 +50,8 @@ from .wellpath import Survey, SurveyError, build_and_hold, vertical
 
 __all__ = ["StringSection", "ToolJoints", "FieldString", "StringElements", "StringError", "soft_string",
            "field_string_preset", "FIELD_STRINGS", "load_field_string", "field_parameters", "GRAVITY",
-           "chain_modes", "chain_stiffness", "string_chain"]
+           "chain_modes", "chain_stiffness", "string_chain", "lumped_node_share", "LumpedFriction", "lumped_friction",
+           "axial_drag"]
 
 GRAVITY = 9.81  # m/s^2 (seed 001, Table 1)
 
@@ -442,22 +443,80 @@ def soft_string(el: StringElements, P: dict):
     hook load while drilling) and ``off_bottom_hook_load`` [N].
     """
     mu = [c * P["friction_factor_cased"] + (1 - c) * P["friction_factor_open_hole"] for c in el.ss_cased]
-    v_ax = P["rate_of_penetration"]
 
     def drag(normal):
         total = 0
         for i, n in enumerate(normal):
-            v_t = el.ss_radius[i] * P["surface_speed"]
-            total = total + mu[i] * n * v_ax / ca.sqrt(v_ax**2 + v_t**2 + 1e-12)
+            total = total + axial_drag(P, mu[i] * n, el.ss_radius[i])
         return total
 
     first, _ = _normal_forces(el, P["wob"])
     bit_wob = ca.fmax(P["wob"] - drag(first), 0)       # one fixed-point pass (module notes)
     normal, tension_top = _normal_forces(el, bit_wob)
-    axial_drag = drag(normal)
+    drag_total = drag(normal)
     _, weight = _normal_forces(el, 0.0)
-    return {"normal": normal, "mu": mu, "bit_wob": bit_wob, "axial_drag": axial_drag,
-            "hook_load": tension_top - axial_drag, "off_bottom_hook_load": weight}
+    return {"normal": normal, "mu": mu, "bit_wob": bit_wob, "axial_drag": drag_total,
+            "hook_load": tension_top - drag_total, "off_bottom_hook_load": weight}
+
+
+def axial_drag(P: dict, mu_normal, radius: float):
+    """Axial drag [N] of a pipe at ``radius`` [m] pressed with ``mu_normal`` (mu_k N) [N], rotating at the operating
+    speed ``surface_speed`` [rad/s] while it moves down at ``rate_of_penetration`` [m/s]: the friction's axial share
+    ``ROP / |v|``."""
+    v_ax, v_t = P["rate_of_penetration"], radius * P["surface_speed"]
+    return mu_normal * v_ax / ca.sqrt(v_ax**2 + v_t**2 + 1e-12)
+
+
+@dataclass(frozen=True)
+class LumpedFriction:
+    """A field string's soft-string contact friction lumped onto the nodes of a uniform ``n_elements`` chain.
+
+    The normal forces are the field plant's (:func:`soft_string`) at a design point (its WOB and parameters),
+    split by the share of each row in casing and in open hole, so that the friction stays linear in the two
+    friction factors, which remain symbolic parameters of the model (as do the Stribeck law's); the WOB's effect on
+    the normal forces is frozen at the design point.  Lumping: :func:`lumped_node_share`.
+
+    Attributes
+    ----------
+    string : str
+        The field string's name.
+    n_elements : int
+        Elements of the chain the nodes belong to (node 0 the top drive, node ``n_elements`` the bit).
+    wob : float
+        Hook WOB of the design point [N].
+    groups : tuple of (int, float, float, float)
+        ``(node, radius [m], N_cased [N], N_open [N])``: the normal force pressing that node at that contact radius,
+        its cased and open-hole parts (the node's kinetic friction is ``(mu_cased N_cased + mu_open N_open) r``).
+    drag : tuple of (float, float, float)
+        ``(radius [m], N_cased [N], N_open [N])`` of the first soft-string pass, by contact radius: the axial drag
+        that the bit's WOB is short of the hook's (:func:`axial_drag`).
+    """
+
+    string: str
+    n_elements: int
+    wob: float
+    groups: tuple[tuple[int, float, float, float], ...]
+    drag: tuple[tuple[float, float, float], ...]
+
+
+def lumped_friction(fs: FieldString, params: PlantParameters, n: int) -> LumpedFriction:
+    """The contact friction of ``fs`` at ``params`` (a design basis') lumped onto a uniform ``n``-element chain."""
+    el = fs.discretise()
+    P = params.as_dict()
+    contact = soft_string(el, P)
+    first, _ = _normal_forces(el, P["wob"])
+    share = lumped_node_share(el, n)
+    groups: dict[tuple[int, float], np.ndarray] = {}
+    drag: dict[float, np.ndarray] = {}
+    for i, (normal, normal_first) in enumerate(zip(contact["normal"], first)):
+        split = np.array([el.ss_cased[i], 1.0 - el.ss_cased[i]])
+        r = float(el.ss_radius[i])
+        drag[r] = drag.get(r, 0.0) + split * float(normal_first)
+        for j in np.flatnonzero(share[i]):
+            groups[(int(j), r)] = groups.get((int(j), r), 0.0) + share[i, j] * split * float(normal)
+    return LumpedFriction(fs.name, int(n), float(P["wob"]),
+                          tuple((j, r, float(v[0]), float(v[1])) for (j, r), v in groups.items() if v.any()),
+                          tuple((r, float(v[0]), float(v[1])) for r, v in drag.items()))
 
 
 # ------------------------------------------------------------------------------------------------
@@ -617,3 +676,28 @@ def string_chain(fs: FieldString, params: PlantParameters) -> tuple[np.ndarray, 
     C_mat = 2.0 * params["material_damping_ratio"] / el.first_mode * chain_stiffness(k)
     C_mud = np.diag(params["mud_viscosity"] * el.node_couette[1:])
     return k, el.node_inertia, C_mat, C_mud
+
+
+def lumped_node_share(el: StringElements, n: int) -> np.ndarray:
+    """Each soft-string row's share of its friction on the nodes of a uniform ``n``-element chain, shape (M, n + 1).
+
+    The coarse chain has the string's series compliance ``C`` cut into ``n`` equal parts: its node ``k`` sits at
+    the compliance coordinate ``S_k = k C / n`` (node 0 the top drive, node ``n`` the bit).  A fine node ``j`` at
+    ``s_j = sum_{i < j} 1 / k_i`` hands its load to the two coarse nodes that bracket it, in proportion to its
+    distance from each along ``s`` (linear interpolation; the rigid BHA, at ``s = C``, goes to node ``n`` whole).
+    This is the consistent load of linear elements in ``s``, under which a chain's steady nodal twists are exact:
+    with node loads ``f_i`` and a bit torque ``T``, the fine string's twist at ``S_k`` is
+    ``S_k T + sum_i f_i min(s_i, S_k)``, and ``sum_l w_il min(S_l, S_k) = min(s_i, S_k)`` for these weights.
+    So the coarse chain in steady rotation has the string's surface torque and its twist at each coarse node
+    (docs/robustness.md, "The along-string friction in the coarse string").
+    """
+    if not (isinstance(n, int) and n >= 1):
+        raise ValueError(f"lumped_node_share: n = {n!r} elements: need an integer >= 1")
+    compliance = np.concatenate([[0.0], np.cumsum(1.0 / el.stiffness)])
+    s = compliance / compliance[-1] * n                     # fine node j in units of coarse elements
+    low = np.minimum(np.floor(s).astype(int), n - 1)
+    w = s - low                                             # share on the coarse node below (deeper)
+    fine_to_coarse = np.zeros((len(s), n + 1))
+    fine_to_coarse[np.arange(len(s)), low] = 1.0 - w
+    fine_to_coarse[np.arange(len(s)), low + 1] += w
+    return el.ss_node_share @ fine_to_coarse

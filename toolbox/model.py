@@ -40,7 +40,7 @@ import numpy as np
 from .parameters import PlantParameters
 
 if TYPE_CHECKING:
-    from .drillstring import FieldString
+    from .drillstring import FieldString, LumpedFriction
 
 __all__ = ["COUPLINGS", "ModelConfig", "SymbolicModel", "build_model", "softplus", "ModelBuilder", "StringParts",
            "add_top_drive", "add_string", "add_bit_and_tool", "add_oscillator", "bit_torque_expr", "add_lateral_bha",
@@ -98,6 +98,13 @@ class ModelConfig:
         A field string from its sections in its well (docs/field-plant.md): elements of at most
         ``string.element_length``, material and mud damping, soft-string contact friction, and the
         hook's WOB less the drag at the bit.  ``string_elements`` then follows from the string.
+    lumped_friction : toolbox.drillstring.LumpedFriction, optional
+        Only for a lumped string (``string = None``): a field string's soft-string contact friction (and the
+        hook's WOB less the axial drag at the bit) on the ``string_elements`` nodes, each row's friction handed
+        to the coarse nodes that bracket it along the compliance (:func:`toolbox.drillstring.lumped_friction`):
+        a design model's along-string friction (docs/robustness.md).  Its normal forces are the field plant's at
+        the design point (constants, like the geometry); the friction factors and the Stribeck law stay
+        symbolic parameters.
     """
 
     coupling: str = "two-way"
@@ -108,9 +115,15 @@ class ModelConfig:
     oscillator: str = "off"
     disturbance_input: bool = False
     string: "FieldString | None" = None
+    lumped_friction: "LumpedFriction | None" = None
 
     def __post_init__(self) -> None:
         from .bitrock import BIT_ROCK_LAWS
+        if self.lumped_friction is not None and (self.string is not None
+                                                 or self.lumped_friction.n_elements != self.string_elements):
+            raise ValueError("lumped_friction is for a lumped string of its own elements (lumped onto "
+                             f"{self.lumped_friction.n_elements}, string_elements = {self.string_elements}"
+                             f"{', and a field string is set' if self.string is not None else ''})")
         if self.string is not None:
             n = self.string.discretise().n_elements
             if self.string_elements not in (1, n):
@@ -379,7 +392,33 @@ def add_string(b: ModelBuilder, config: "ModelConfig", omega_td) -> StringParts:
     # String torque at the surface: the top element plus the frame dampers' reaction (N > 1).
     surface_torque = element_torque[0] + (sum(frame_damping[1:], frame_damping[0]) if N > 1 else 0)
     total_twist = twists[0] if N == 1 else sum(twists[1:], twists[0])
+    if config.lumped_friction is not None:
+        # The borehole's reaction on the nodes (not the top drive's frame): node 0's loads the top drive.
+        friction = _lumped_friction(b, config, node_speed)
+        frame_damping = [frame_damping[j] - friction[j + 1] for j in range(N)]
+        surface_torque = surface_torque + friction[0]
     return StringParts(twists, speeds, node_inertia, element_torque, frame_damping, surface_torque, total_twist)
+
+
+def _lumped_friction(b: ModelBuilder, config: "ModelConfig", node_speed: list) -> list:
+    """The lumped contact friction on the N + 1 nodes of a lumped string [N m, opposing each node's speed].
+
+    Sets ``b.P["wob"]`` to the WOB at the bit and adds the outputs ``bit_wob`` and ``string_friction_torque`` (the
+    contact friction alone: the lumped string has no absolute mud drag).
+    """
+    from .drillstring import axial_drag
+    P, lf = b.P, config.lumped_friction
+
+    def mu_normal(cased, open_hole):
+        return P["friction_factor_cased"] * cased + P["friction_factor_open_hole"] * open_hole
+    friction = [ca.SX(0)] * len(node_speed)
+    for j, radius, cased, open_hole in lf.groups:
+        friction[j] = friction[j] + contact_friction_torque(P, mu_normal(cased, open_hole), 1.0, radius, node_speed[j])
+    drag = sum(axial_drag(P, mu_normal(c, o), r) for r, c, o in lf.drag)
+    bit_wob = ca.fmax(P["wob"] - drag, 0)
+    b.P = {**P, "wob": bit_wob}
+    b.extra_outputs += [("bit_wob", "N", bit_wob), ("string_friction_torque", "N m", sum(friction[1:], friction[0]))]
+    return friction
 
 
 def _string_states(b: ModelBuilder, config: "ModelConfig") -> tuple[list, list]:
@@ -564,6 +603,7 @@ def model_name(config: "ModelConfig") -> str:
         "seed001" if config.string is None else config.string.name, config.coupling,
         None if config.bit_rock == "tucker-wang" else config.bit_rock,
         None if config.string_elements == 1 or config.string is not None else f"N{config.string_elements}",
+        None if config.lumped_friction is None else f"friction-{config.lumped_friction.string}",
         None if config.top_drive == "speed" else f"td-{config.top_drive}",
         "bit" if config.bit_dof else None,
         "dist" if config.disturbance_input else None,
