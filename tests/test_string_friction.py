@@ -2,8 +2,9 @@
 
 The design model carries the basis string's soft-string friction (the field plant's normal forces at the design
 point, ``ModelConfig(lumped_friction=...)``), each row handed to the two coarse nodes that bracket it along the
-compliance (:func:`toolbox.drillstring.lumped_friction`, :func:`toolbox.drillstring.lumped_node_share`).  The oracle of the statics is the field plant
-itself: its 48 (50) elements in steady rotation, solved by Newton on the builder's model.
+compliance (:func:`toolbox.drillstring.lumped_friction`, :func:`toolbox.drillstring.lumped_node_share`).  The
+oracle of the statics is the field plant itself: its 48 (50) elements in steady rotation, solved by Newton on the
+builder's model.
 """
 
 from __future__ import annotations
