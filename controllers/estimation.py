@@ -314,10 +314,10 @@ class EKF(Estimator):
     ----------
     string_elements : int
         N of the estimator's string model (default 1).
-    string_friction : bool, optional
+    string_friction : bool
         The design model carries the basis string's along-string contact friction on its nodes
-        (:func:`toolbox.design_model.design_model`'s ``friction``).  Default (``None``): the coarse string
-        (N > 1) on a field basis, the pendulum never.
+        (:func:`toolbox.design_model.design_model`'s ``friction``; default ``False``: measured worse on
+        ``field-deviated-5km``, docs/robustness.md).
     friction_scale : bool
         Carry ``friction_scale`` [-], a random-walk scale on both friction factors of the design model's
         along-string friction (default ``False``; only where the design model carries the friction), instead of
@@ -400,11 +400,11 @@ class EKF(Estimator):
                  open_gate_when_inconsistent: bool = True, buffer_time: float = 8.0,
                  delay_compensation: bool = True, record: bool = False, disturbance: bool | None = None,
                  disturbance_change: float = 0.3, disturbance_time: float = 600.0,
-                 string_friction: bool | None = None, friction_scale: bool = False):
-        if string_friction not in (None, True, False) or friction_scale not in (True, False):
+                 string_friction: bool = False, friction_scale: bool = False):
+        if string_friction not in (True, False) or friction_scale not in (True, False):
             raise ValueError(f"string_friction = {string_friction!r}, friction_scale = {friction_scale!r}: "
-                             "string_friction must be true, false or unset, friction_scale true or false")
-        self.string_friction, self.friction_scale_option = string_friction, bool(friction_scale)
+                             "must be true or false")
+        self.string_friction, self.friction_scale_option = bool(string_friction), bool(friction_scale)
         if not (math.isfinite(disturbance_change) and disturbance_change >= 0
                 and math.isfinite(disturbance_time) and disturbance_time > 0):
             raise ValueError(f"disturbance_change = {disturbance_change!r}, disturbance_time = {disturbance_time!r}: "
@@ -672,8 +672,9 @@ class EKF(Estimator):
     def carries_disturbance(self, context: ControlContext) -> bool:
         """Whether the filter carries ``bit_torque_disturbance``: as set, else (``disturbance=None``) when the design
         basis is a string in its well (``context.design.field``: a field plant), whose along-string friction and
-        steady mud drag the design model lacks.  A lumped plant (the seed-001 pendulum, the N-element string) has
-        none: the rock factor alone."""
+        steady mud drag the design model lacks, unless the filter carries the friction scale instead (the two are one
+        direction at an operating point).  A lumped plant (the seed-001 pendulum, the N-element string) has none: the
+        rock factor alone."""
         if self.disturbance_option is not None:
             return self.disturbance_option
         return bool(getattr(context.design, "field", False)) and not getattr(self, "friction_scale", False)

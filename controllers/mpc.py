@@ -120,10 +120,10 @@ class NMPCSettings:
         tabulated model at every stage.
     string_elements : int
         N of the prediction model's string (default 1, the paper's pendulum).
-    string_friction : bool or None
+    string_friction : bool
         The prediction model carries the basis string's along-string contact friction on its nodes
-        (:func:`toolbox.design_model.design_model`'s ``friction``); ``None`` (default): the coarse string
-        (N > 1) on a field basis, the pendulum never.
+        (:func:`toolbox.design_model.design_model`'s ``friction``; default ``False``: measured worse on
+        ``field-deviated-5km``, docs/robustness.md).
     speed_window : (float, float)
         The driller's window of the speed reference [rad/s] (default 30-200 rpm).
     bit_speed_floor : float
@@ -175,7 +175,7 @@ class NMPCSettings:
     stiffness_rock_factor: float = 1.5
     hold_excess: bool = True
     string_elements: int = 1
-    string_friction: bool | None = None
+    string_friction: bool = False
     speed_window: tuple[float, float] = (30.0 * RPM, 200.0 * RPM)
     bit_speed_floor: float = 1.0
     min_flow: float | None = None
@@ -214,6 +214,8 @@ class NMPCSettings:
             raise ValueError(f"max_iter = {self.max_iter!r}: must be an integer >= 1")
         if self.substeps is not None and not (isinstance(self.substeps, int) and self.substeps >= 1):
             raise ValueError(f"substeps = {self.substeps!r}: must be None or an integer >= 1")
+        if self.string_friction not in (True, False):
+            raise ValueError(f"string_friction = {self.string_friction!r}: must be true or false")
         if self.time_budget is not None and not (math.isfinite(self.time_budget) and self.time_budget > 0):
             raise ValueError(f"time_budget = {self.time_budget!r} s: must be None or finite and > 0")
         if self.min_flow is not None and not (math.isfinite(self.min_flow) and self.min_flow >= 0):

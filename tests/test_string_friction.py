@@ -98,30 +98,35 @@ def test_lumped_node_share_conserves_each_row_and_is_exact_on_min():
         lumped_node_share(el, 0)
 
 
-def test_defaults_carry_the_friction_on_a_field_basis_only(deviated):
-    """The coarse string carries it on a field basis (32.6 kN m kinetic on field-deviated-5km, the figure
-    docs/robustness.md quotes, to 0.5 %); not on a lumped basis (seed 001); the pendulum only when asked."""
+def test_the_friction_is_carried_when_asked(deviated):
+    """``friction=True``: the coarse string carries 32.6 kN m kinetic on field-deviated-5km (the figure
+    docs/robustness.md quotes, to 0.5 %); by default no model does (measured worse, docs/robustness.md); a lumped
+    (seed-001) basis and a vertical well have no side force and carry none even when asked; the EKF's and the
+    NMPC's options reach their design models; bad input raises."""
     p, basis = deviated
-    dm = coarse_string(basis, 3)
+    dm = coarse_string(basis, 3, friction=True)
     lf = dm.config.lumped_friction
     assert lf.string == p.string.name and lf.n_elements == 3 and dm.name == "coarse-string-N3-friction"
     assert node_friction_capacity(dm.config, dm.params).sum() == pytest.approx(32.6e3, rel=5e-3)
     assert "32.6 kN m" in dm.derivation
-    assert coarse_string(basis, 3, friction=False).config.lumped_friction is None
+    assert coarse_string(basis, 3).config.lumped_friction is None
     assert fitted_pendulum(basis).config.lumped_friction is None
     assert fitted_pendulum(basis, friction=True).config.lumped_friction.n_elements == 1
     lumped = plant_preset("seed001")
-    assert coarse_string(nominal_basis(lumped.params), 3).config.lumped_friction is None
+    assert coarse_string(nominal_basis(lumped.params), 3, friction=True).config.lumped_friction is None
     vertical = plant_preset("field-vertical-5km")              # no side force: nothing to carry
-    assert coarse_string(nominal_basis(vertical.params, vertical.string), 3).config.lumped_friction is None
-    assert EKF(string_elements=3).declare(basis).config.lumped_friction == lf
-    assert NMPCController(NMPCSettings(string_elements=3, string_friction=False)).declare(basis).config.lumped_friction is None
+    assert coarse_string(nominal_basis(vertical.params, vertical.string), 3, friction=True).config.lumped_friction is None
+    assert EKF(string_elements=3, string_friction=True).declare(basis).config.lumped_friction == lf
+    assert EKF(string_elements=3).declare(basis).config.lumped_friction is None
+    assert NMPCController(NMPCSettings(string_elements=3, string_friction=True)).declare(basis).config.lumped_friction == lf
     with pytest.raises(ValueError, match="lumped string"):
         ModelConfig(string=p.string, lumped_friction=lf)
     with pytest.raises(ValueError, match="lumped string"):
         ModelConfig(string_elements=2, lumped_friction=lf)
     with pytest.raises(ValueError, match="string_friction"):
         EKF(string_friction="yes")
+    with pytest.raises(ValueError, match="string_friction"):
+        NMPCSettings(string_friction=None)
 
 
 def test_friction_jacobians_match_central_differences(deviated):
@@ -130,7 +135,7 @@ def test_friction_jacobians_match_central_differences(deviated):
     discrete RK4 Jacobian match central differences to 1e-6 relative (steps 1e-6 of each state's scale; absolute floor
     1e-8 of the largest entry, above the differences' round-off eps |x| / h ~ 3e-9 on states of ~30)."""
     p, basis = deviated
-    dm = coarse_string(basis, 3, top_drive="torque")
+    dm = coarse_string(basis, 3, top_drive="torque", friction=True)
     em = estimator_model(3, disturbance=False, lumped_friction=dm.config.lumped_friction, friction_scale=True)
     assert em.names[-2:] == (ROCK_FACTOR, FRICTION_SCALE)
     pv = em.model.parameter_vector(dm.params)
@@ -156,7 +161,7 @@ def test_friction_scale_scales_the_along_string_friction(deviated):
     torques add up to the model's ``string_friction_torque`` output (1e-9).  Without penetration (ROP 0): the scale
     also scales the axial drag, which moves the bit's WOB and so the bit torque (by 0.2 % of the friction here)."""
     p, basis = deviated
-    dm = coarse_string(basis, 3, top_drive="torque")
+    dm = coarse_string(basis, 3, top_drive="torque", friction=True)
     em = estimator_model(3, lumped_friction=dm.config.lumped_friction, friction_scale=True)
     pv = em.model.parameter_vector(dm.params.replace(rate_of_penetration=0.0))
     w = dm.params["surface_speed"]
@@ -181,11 +186,11 @@ def test_disturbance_and_friction_scale_are_not_separable_at_an_operating_point(
     disturbance alone or the friction scale alone the rank is 8 of 8, with both 8 of 9 (singular values below 1e-8
     of the largest: the deficient one ~1e-19, the smallest kept ~3e-7).  In steady rotation the surface sees the sum
     of the torques, not where they act.  (On field-vertical-5km there is no contact friction: the design model
-    carries none, and the scale would be unobservable; test_defaults_carry_the_friction_on_a_field_basis_only.)"""
+    carries none, and the scale would be unobservable; test_the_friction_is_carried_when_asked.)"""
     for preset, ranks in (("field-deviated-5km", (8, 8, 8)),):
         p = plant_preset(preset)
         basis = nominal_basis(p.params, p.string)
-        dm = coarse_string(basis, 3, top_drive="torque")
+        dm = coarse_string(basis, 3, top_drive="torque", friction=True)
         em = estimator_model(3, disturbance=True, lumped_friction=dm.config.lumped_friction, friction_scale=True)
         pv = em.model.parameter_vector(dm.params)
         w = dm.params["surface_speed"]
@@ -217,7 +222,7 @@ def test_the_nmpc_holds_the_estimated_friction_scale(deviated):
     """The NMPC's parameters of a step: both friction factors times the estimate's friction scale, b0 times the
     rock factor, the disturbance in its slot (exact)."""
     p, basis = deviated
-    ctl = NMPCController(NMPCSettings(string_elements=3))
+    ctl = NMPCController(NMPCSettings(string_elements=3, string_friction=True))
     dm = ctl.declare(basis)
     from controllers.prediction import build_prediction_model
     ctl.pm = build_prediction_model(dm.params, string_elements=3, lumped_friction=dm.config.lumped_friction)
@@ -238,14 +243,14 @@ def test_the_ekf_carries_the_friction_scale_instead_of_the_disturbance(deviated)
     from tests.test_disturbance_estimation import _context
     p, basis = deviated
     ctx = dataclasses.replace(_context(p.params), design=basis)
-    ekf = EKF(string_elements=3, friction_scale=True)
+    ekf = EKF(string_elements=3, string_friction=True, friction_scale=True)
     ekf.reset(ctx)
     assert ekf.names[-2:] == (ROCK_FACTOR, FRICTION_SCALE) and DISTURBANCE not in ekf.names
     assert ekf.rock_walk == 0.0 and ekf.P[-2, -2] == pytest.approx(1e-8)
     assert ekf.x[-1] == 1.0 and ekf.P[-1, -1] == pytest.approx(0.09)
     assert ekf.Q[-1, -1] == pytest.approx(0.09 / 600.0 * ctx.drive_sample_time, rel=1e-12)
     with pytest.raises(ValueError, match="one direction"):
-        EKF(string_elements=3, friction_scale=True, disturbance=True).reset(ctx)
+        EKF(string_elements=3, string_friction=True, friction_scale=True, disturbance=True).reset(ctx)
     vertical = plant_preset("field-vertical-5km")
     ekf.reset(dataclasses.replace(_context(vertical.params), design=nominal_basis(vertical.params, vertical.string)))
     assert FRICTION_SCALE not in ekf.names and ekf.names[-1] == DISTURBANCE

@@ -266,3 +266,6 @@ def test_the_coarse_string_strategy_file_reaches_the_nmpc_and_the_ekf():
     n3 = strategies["nmpc-speed-n3"]
     assert n3.options == {"string_elements": 3} and n3.estimator_options == {"string_elements": 3}
     assert strategies["nmpc-speed"].options == {}
+    fr = strategies["nmpc-speed-n3-friction"]
+    assert fr.options["string_friction"] is True and fr.estimator_options["string_friction"] is True
+    assert strategies["nmpc-speed-n3-friction-scale"].estimator_options["friction_scale"] is True

@@ -18,12 +18,11 @@ Two reductions:
   basis string's pipe inertia, BHA inertia and series stiffness, and Rayleigh coefficients that give its
   first mode the string's material (stiffness-proportional) and mud (mass-proportional) damping ratios.
 
-Both carry the basis string's along-string contact friction when the basis is a string in its well
-(``DesignBasis.field``; the coarse string by default, the pendulum when asked: ``friction=True``): the
-field plant's soft-string normal forces of the nominal parameters, each row's friction handed to the
-two model nodes that bracket it along the compliance (``ModelConfig(lumped_friction=...)``,
-:func:`toolbox.drillstring.lumped_friction`), so that in steady rotation the model has the string's
-surface torque and its twist at every model node.
+Both can carry the basis string's along-string contact friction (``friction=True``; not the default,
+which measured worse: docs/robustness.md): the field plant's soft-string normal forces of the nominal
+parameters, each row's friction handed to the two model nodes that bracket it along the compliance
+(``ModelConfig(lumped_friction=...)``, :func:`toolbox.drillstring.lumped_friction`), so that in steady
+rotation the model has the string's surface torque and its twist at every model node.
 
 Without a string in the basis the design model is the pendulum of the basis' lumped parameters.
 The steady, absolute part of the mud drag (and the friction where a model does not carry it) is not in
@@ -242,9 +241,9 @@ def node_friction_capacity(config: ModelConfig, params: PlantParameters) -> np.n
     return out
 
 
-def _with_friction(dm: DesignModel, basis: DesignBasis, friction: bool | None) -> DesignModel:
-    """``dm`` carrying the basis string's contact friction (``friction``; ``None``: on a field basis)."""
-    if not (basis.field if friction is None else friction):
+def _with_friction(dm: DesignModel, basis: DesignBasis, friction: bool) -> DesignModel:
+    """``dm`` carrying the basis string's contact friction when ``friction`` (and the basis string has any)."""
+    if not friction:
         return dm
     if basis.string is None:
         raise ValueError("friction = True needs a design basis with a string (its well path and side forces)")
@@ -293,11 +292,12 @@ def _fitted_pendulum(basis: DesignBasis, bit_rock: str, top_drive: str) -> Desig
 
 
 def coarse_string(basis: DesignBasis, n: int, bit_rock: str = "tucker-wang", top_drive: str = "speed-loop",
-                  friction: bool | None = None) -> DesignModel:
+                  friction: bool = False) -> DesignModel:
     """The builder's uniform ``n``-element string with the basis string's inertias, stiffness and damping ratios.
 
-    ``friction``: carry the basis string's contact friction on the nodes (:func:`node_friction_capacity`);
-    ``None`` (default): on a field basis (``basis.field``), where the plant has it.
+    ``friction``: carry the basis string's contact friction on the nodes (:func:`node_friction_capacity`; a well
+    without side forces has none to carry).  Not the default: on ``field-deviated-5km`` the NMPC and the EKF did
+    worse with it, at 2-3 times the RTI cost (docs/robustness.md).
     """
     if not (isinstance(n, int) and n >= 2):
         raise ValueError(f"coarse_string: n = {n!r} elements: need an integer >= 2 (n = 1 is the fitted pendulum)")
@@ -326,12 +326,11 @@ def _coarse_string(basis: DesignBasis, n: int, bit_rock: str, top_drive: str) ->
 
 
 def design_model(basis: DesignBasis, string_elements: int = 1, bit_rock: str = "tucker-wang",
-                 top_drive: str = "speed-loop", friction: bool | None = None) -> DesignModel:
+                 top_drive: str = "speed-loop", friction: bool = False) -> DesignModel:
     """The design model of ``string_elements`` (1: :func:`fitted_pendulum`, more: :func:`coarse_string`).
 
-    ``friction``: carry the basis string's contact friction; ``None``: each reduction's default (the coarse string
-    on a field basis, the pendulum never).
+    ``friction``: carry the basis string's contact friction on the model's nodes (default ``False``).
     """
     if string_elements == 1:
-        return fitted_pendulum(basis, bit_rock, top_drive, bool(friction))
+        return fitted_pendulum(basis, bit_rock, top_drive, friction)
     return coarse_string(basis, string_elements, bit_rock, top_drive, friction)
