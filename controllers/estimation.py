@@ -305,7 +305,8 @@ class EKF(Estimator):
 
     State ``(top_drive_speed [rad/s], twist [rad], bit_speed [rad/s], rock_factor [-])`` for N = 1
     (the model's states then ``rock_factor`` for N > 1), then ``bit_torque_disturbance [N m]`` when it
-    carries the disturbance (``disturbance``; by default on a field design basis).  Input: the measured applied motor torque
+    carries the disturbance (``disturbance``; by default on a field design basis), or ``friction_scale [-]`` in its
+    place (``friction_scale``).  Input: the measured applied motor torque
     ``measurement.motor_torque`` [N m] (held over the last sample).  Measurements every drive
     sample: ``top_drive_speed`` [rad/s] and ``surface_torque`` [N m]; now and then a downhole
     bit-speed window mean [rad/s], fused at the time it was taken (roll-back in a ring buffer).
