@@ -40,8 +40,8 @@ from toolbox.closed_loop import Estimate
 from toolbox.model import ModelConfig, SymbolicModel, build_model, input_as_parameter
 from toolbox.parameters import PlantParameters
 
-__all__ = ["TableGrid", "BitTorqueTable", "bit_torque_table", "PressureTable", "PredictionModel",
-           "build_prediction_model", "REQUIRED_ESTIMATES", "DISTURBANCE_ESTIMATE"]
+__all__ = ["TableGrid", "BitTorqueTable", "bit_torque_table", "PressureTable", "PredictionModel", "BufferedFunction",
+           "build_prediction_model", "REQUIRED_ESTIMATES", "DISTURBANCE_ESTIMATE", "FRICTION_SCALE_ESTIMATE"]
 
 #: What the prediction model reads from an :class:`~toolbox.closed_loop.Estimate`, by name.
 REQUIRED_ESTIMATES = ("top_drive_speed", "twist", "bit_speed", "rock_factor")
@@ -51,8 +51,60 @@ REQUIRED_ESTIMATES = ("top_drive_speed", "twist", "bit_speed", "rock_factor")
 #: parameter of the prediction model by :func:`toolbox.model.input_as_parameter`).  Absent: 0.
 DISTURBANCE_ESTIMATE = "bit_torque_disturbance"
 
+#: The estimate's scale [-] on the along-string friction factors (``controllers.estimation.FRICTION_SCALE``), held
+#: over the horizon on a prediction model that carries the friction.
+FRICTION_SCALE_ESTIMATE = "friction_scale"
+
 #: RK4 is stable on the negative real axis up to h |lambda| = 2.785; the substeps keep h |lambda| below this.
 RK4_STABILITY_MARGIN = 2.5
+
+
+def compiled(fn: ca.Function) -> ca.Function:
+    """``fn`` compiled with the system C compiler and cached on disk by a hash of its C source
+    (:func:`toolbox.radau.compiled`: once per machine, loaded in milliseconds afterwards); ``fn`` itself,
+    run in CasADi's virtual machine, when no compiler is found."""
+    from toolbox.radau import compiled as compile_cached
+    return compile_cached(fn) if compiler_available() else fn
+
+
+def compiler_available() -> bool:
+    """True when a C compiler is on the PATH (:func:`toolbox.radau.compiler_available`)."""
+    from toolbox.radau import compiler_available as available
+    return available()
+
+
+class BufferedFunction:
+    """A CasADi Function called through its buffer on fixed numpy arrays (one per input and output, nonzeros in
+    CasADi's column-major order): a plain Python call converts every input and output (30-80 us a call here).
+
+    ``f(*inputs)`` copies the inputs into place, evaluates and returns the outputs' arrays -- views that the next
+    call overwrites (copy what must outlive it).  Not thread-safe (one set of arrays)."""
+
+    def __init__(self, fn: ca.Function):
+        self.fn = fn
+        self.inputs = [np.zeros(fn.nnz_in(i)) for i in range(fn.n_in())]
+        self.outputs = [np.zeros(fn.nnz_out(i)) for i in range(fn.n_out())]
+        self._buffer, self._eval = fn.buffer()
+        for i, a in enumerate(self.inputs):
+            self._buffer.set_arg(i, memoryview(a))
+        for i, a in enumerate(self.outputs):
+            self._buffer.set_res(i, memoryview(a))
+
+    def __call__(self, *inputs) -> list[np.ndarray]:
+        for a, x in zip(self.inputs, inputs):
+            a[:] = np.ravel(x, order="F")
+        self._eval()
+        return self.outputs
+
+
+
+def _rk4(rhs, y, v, p, h):
+    """One classical RK4 step of ``y' = rhs(y, v, p)`` over ``h`` [s], ``v`` and ``p`` held."""
+    k1 = rhs(y, v, p)
+    k2 = rhs(y + 0.5 * h * k1, v, p)
+    k3 = rhs(y + 0.5 * h * k2, v, p)
+    k4 = rhs(y + h * k3, v, p)
+    return y + h / 6.0 * (k1 + 2 * k2 + 2 * k3 + k4)
 
 
 # ------------------------------------------------------------------------------------------------
@@ -373,33 +425,86 @@ class PredictionModel:
         if key not in self._cache:
             if not (math.isfinite(step) and step > 0 and substeps >= 1):
                 raise ValueError(f"step = {step!r} s, substeps = {substeps!r}: need step > 0 and substeps >= 1")
-            z = ca.SX.sym("z", self.nz)
-            v = ca.SX.sym("v", 2)
-            p = ca.SX.sym("p", self.model.p.numel())
-            if hold:
-                m = self.split_model
-                f = m.ode_function()
-                P = {name: p[i] for i, name in enumerate(m.parameter_names)}
-                excess = self.table.excess_expr(z[self.model.state_index("bit_speed")], z[self.nx + 1], P)
-
-                def rhs(zz, vv, pp):
-                    u = ca.SX.zeros(m.nu)
-                    u[m.input_index("speed_reference")] = zz[self.nx]
-                    # the excess brakes the bit; the estimated disturbance (the last parameter) adds to it
-                    u[m.input_index("bit_torque_disturbance")] = pp[-1] - excess
-                    return ca.vertcat(f(zz[:self.nx], u, pp[:-1]), vv)
-            else:
-                rhs = self.augmented_rhs()
-            h = step / substeps
-            zk = z
+            start, rhs = self._held_stages(hold)
+            z, v, p = start.sx_in(0), ca.SX.sym("v", 2), start.sx_in(1)
+            y = start(z, p)[0]
             for _ in range(substeps):
-                k1 = rhs(zk, v, p)
-                k2 = rhs(zk + 0.5 * h * k1, v, p)
-                k3 = rhs(zk + 0.5 * h * k2, v, p)
-                k4 = rhs(zk + h * k3, v, p)
-                zk = zk + h / 6.0 * (k1 + 2 * k2 + 2 * k3 + k4)
-            self._cache[key] = ca.Function("F", [z, v, p], [zk], ["z", "v", "p"], ["z_next"])
+                y = _rk4(rhs, y, v, p, step / substeps)
+            self._cache[key] = ca.Function("F", [z, v, p], [y[:self.nz]], ["z", "v", "p"], ["z_next"])
         return self._cache[key]
+
+    def _held_stages(self, hold: bool) -> tuple[ca.Function, Any]:
+        """The shooting map in two pieces, ``start: (z, p) -> (y0, dy0/dz)`` and the right-hand side ``rhs(y, v, p)``
+        of ``y = [z; e]``: ``e`` the excess torque held over the interval (``e' = 0``; absent without ``hold``)."""
+        z = ca.SX.sym("z", self.nz)
+        p = ca.SX.sym("p", self.model.p.numel())
+        if not hold:
+            start = ca.Function("start", [z, p], [z, ca.SX.eye(self.nz)], ["z", "p"], ["y0", "dy0_dz"])
+            return start, self.augmented_rhs()
+        m = self.split_model
+        f = m.ode_function()
+        P = {name: p[i] for i, name in enumerate(m.parameter_names)}
+        excess = self.table.excess_expr(z[self.model.state_index("bit_speed")], z[self.nx + 1], P)
+        y0 = ca.vertcat(z, excess)
+        start = ca.Function("start", [z, p], [y0, ca.jacobian(y0, z)], ["z", "p"], ["y0", "dy0_dz"])
+
+        def rhs(yy, vv, pp):
+            u = ca.SX.zeros(m.nu)
+            u[m.input_index("speed_reference")] = yy[self.nx]
+            # the excess brakes the bit; the estimated disturbance (the last parameter) adds to it
+            u[m.input_index("bit_torque_disturbance")] = pp[-1] - yy[self.nz]
+            return ca.vertcat(f(yy[:self.nx], u, pp[:-1]), vv, 0)
+        return start, rhs
+
+    def shooting_sensitivity(self, step: float, substeps: int, hold_excess: bool = False) -> ca.Function:
+        """``(z, v, p) -> (z_next, dz_next/dz, dz_next/dv)``: :meth:`shooting_function` with its Jacobians, for a
+        real-time iteration's linearisation (``z`` (nz, 1), ``v`` (2, 1); mappable over the intervals).
+
+        Built from one RK4 substep carrying its sensitivities (``Y+ = A Y``, ``W+ = A W + B`` with ``A, B``
+        the substep's Jacobians), called ``substeps`` times with the substep ``h`` as an input: about 1.4 k
+        instructions for the pendulum's kernel, against 9.7 k for the unrolled interval's Jacobian, so that
+        ``compiled(dF.map(N))`` (:func:`compiled`) compiles in about a second.  It gives the symbolic Jacobian
+        of :meth:`shooting_function` to rounding (the chain rule taken in another order).
+        """
+        return self._interval(step, substeps, hold_excess, True)
+
+    def substep_shooting(self, step: float, substeps: int, hold_excess: bool = False) -> ca.Function:
+        """``(z, v, p) -> z_next``: :meth:`shooting_function` as one RK4 substep Function called ``substeps`` times
+        (as :meth:`shooting_sensitivity`, without the Jacobians): the same map to rounding, small to compile."""
+        return self._interval(step, substeps, hold_excess, False)
+
+    def _interval(self, step: float, substeps: int, hold_excess: bool, sensitivities: bool):
+        hold = bool(hold_excess) and self.table is not None
+        key = ("interval", float(step), int(substeps), hold, bool(sensitivities))
+        if key in self._cache:
+            return self._cache[key]
+        if not (math.isfinite(step) and step > 0 and substeps >= 1):
+            raise ValueError(f"step = {step!r} s, substeps = {substeps!r}: need step > 0 and substeps >= 1")
+        start, rhs = self._held_stages(hold)
+        ny = self.nz + (1 if hold else 0)
+        y, v, p, h = ca.SX.sym("y", ny), ca.SX.sym("v", 2), start.sx_in(1), ca.SX.sym("h")
+        y1 = _rk4(rhs, y, v, p, h)
+        if sensitivities:
+            Y, W = ca.SX.sym("Y", ny, self.nz), ca.SX.sym("W", ny, 2)
+            A, B = ca.jacobian(y1, y), ca.jacobian(y1, v)
+            kernel = ca.Function("rk4_sensitivity", [y, Y, W, v, p, h], [y1, ca.mtimes(A, Y), ca.mtimes(A, W) + B])
+        else:
+            kernel = ca.Function("rk4_substep", [y, v, p, h], [y1])
+        z, vv, pp = ca.MX.sym("z", self.nz), ca.MX.sym("v", 2), ca.MX.sym("p", p.numel())
+        yk, Yk = start(z, pp)
+        Wk = ca.MX.zeros(ny, 2)
+        for _ in range(substeps):
+            if sensitivities:
+                yk, Yk, Wk = kernel(yk, Yk, Wk, vv, pp, step / substeps)
+            else:
+                yk = kernel(yk, vv, pp, step / substeps)
+        if sensitivities:
+            fn = ca.Function("dF", [z, vv, pp], [yk[:self.nz], Yk[:self.nz, :], Wk[:self.nz, :]], ["z", "v", "p"],
+                             ["z_next", "dz_dz", "dz_dv"])
+        else:
+            fn = ca.Function("F_substeps", [z, vv, pp], [yk[:self.nz]], ["z", "v", "p"], ["z_next"])
+        self._cache[key] = fn
+        return fn
 
     def stable_substeps(self, step: float, speeds=(0.0, 0.5, 2.0, 10.0, 25.0), rock_factor: float = 2.0,
                         max_flow: float = 0.0) -> int:
@@ -426,7 +531,9 @@ class PredictionModel:
 
     # -- states ---------------------------------------------------------------------------------------
     def equilibrium_guess(self, speed: float, rock_factor: float = 1.0, flow: float = 0.0) -> np.ndarray:
-        """A state of steady rotation at ``speed`` [rad/s]: twist from the bit torque, the loop's integral holding it."""
+        """A state of steady rotation at ``speed`` [rad/s]: twist from the bit torque, the loop's integral holding it
+        (and the string's contact friction where the model carries it: its ``string_friction_torque`` output, which
+        depends on the node speeds alone)."""
         values = self.params.as_dict()
         values["b0"] *= rock_factor
         if self.table is not None:
@@ -434,6 +541,11 @@ class PredictionModel:
         else:
             torque = float(bit_rock_torque(self.model.config.bit_rock, speed, values))
         x = np.zeros(self.nx)
+        if "string_friction_torque" in self.model.output_names:
+            rolling = self._fill(x.copy(), 0.0, speed, speed, 0.0)
+            u = self.model.default_input(values)
+            y = self.model.output_function()(rolling, u, self.parameter_vector(rock_factor))
+            torque += float(y[self.model.output_index("string_friction_torque")])
         return self._fill(x, total_twist=torque / values["torsional_stiffness"], bit_speed=speed,
                           top_drive_speed=speed, integral=torque)
 
@@ -496,7 +608,7 @@ class PredictionModel:
 
 def build_prediction_model(params: PlantParameters, bit_rock: str = "tucker-wang", tool: Any = None,
                            max_flow: float | None = None, string_elements: int = 1,
-                           grid: TableGrid | None = None) -> PredictionModel:
+                           grid: TableGrid | None = None, lumped_friction: Any = None) -> PredictionModel:
     """The NMPC's prediction model, from :func:`toolbox.model.build_model`.
 
     Parameters
@@ -511,16 +623,20 @@ def build_prediction_model(params: PlantParameters, bit_rock: str = "tucker-wang
     string_elements : int
         N lumped string elements (default 1, the paper's pendulum).
     grid : TableGrid, optional
+    lumped_friction : toolbox.drillstring.LumpedFriction, optional
+        The along-string contact friction on the lumped nodes (``ModelConfig.lumped_friction``: the design
+        model's, toolbox/design_model.py).
     """
     if tool is None:
         config = ModelConfig(coupling="none", bit_rock=bit_rock, string_elements=string_elements,
-                             top_drive="speed-loop", disturbance_input=True)
+                             top_drive="speed-loop", disturbance_input=True, lumped_friction=lumped_friction)
         return PredictionModel(input_as_parameter(build_model(config), DISTURBANCE_ESTIMATE), None, params)
     if max_flow is None:
         raise ValueError("a prediction model with a tool needs max_flow (the pump's rated flow, m^3/s)")
     table = bit_torque_table(bit_rock, tool, params, max_flow, grid)
     config = ModelConfig(coupling="none", bit_rock=bit_rock, string_elements=string_elements,
-                         top_drive="speed-loop", oscillator="tabulated", disturbance_input=True)
+                         top_drive="speed-loop", oscillator="tabulated", disturbance_input=True,
+                         lumped_friction=lumped_friction)
     split = dataclasses.replace(config, oscillator="off")
     model = input_as_parameter(build_model(config, bit_torque_law=table.torque_expr), DISTURBANCE_ESTIMATE)
     return PredictionModel(model, table, params, build_model(split))
