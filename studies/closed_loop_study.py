@@ -476,9 +476,10 @@ def _speed_advisor(case: ClosedLoopCase, controller, design: PlantParameters, wi
     on_move = getattr(controller, "set_speed_window", None)
     if on_move is not None:
         # The reference is held below the top of the safe interval once the start has settled (SETTLE_TIME; no
-        # window: the NMPC's own window, widened to the escape speed when it leaves rolling).  Its low end stays the NMPC's own: every start from rest passes the
-        # low speeds, and a low bound there forces the fastest ramp -- measured at 220 kN with [90, 110] rpm, the
-        # start at 110 rpm rolled on the wall where the same start under [30, 110] rpm stays off it.
+        # window: the NMPC's own window, widened to the escape speed when it leaves rolling).  Its low end stays the
+        # NMPC's own: every start from rest passes the low speeds, and a low bound there forces the fastest ramp --
+        # measured at 220 kN with [90, 110] rpm, the start at 110 rpm rolled on the wall where the same start under
+        # [30, 110] rpm stays off it.
         lo0, hi0 = controller.settings.speed_window
         no_window = band[0] == band[1]
 
