@@ -605,6 +605,11 @@ class EKF(Estimator):
             self.fuse_telemetry(float(measurement.bit_speed_sample), float(measurement.bit_speed_sample_time))
         return self.estimate()
 
+    def summary(self) -> dict:
+        """The run's counters (updates, gate, telemetry) and the estimated quantities, JSON-ready."""
+        return {"estimator": self.name, "string_elements": self.string_elements, "names": list(self.names),
+                "disturbance": bool(self.disturbance), "counters": dict(getattr(self, "counters", {}))}
+
     def estimate(self) -> Estimate:
         """The current estimate (mean, covariance) as an :class:`~toolbox.closed_loop.Estimate`."""
         est = Estimate(self.t, self.names, self.x.copy(), self.P.copy(), self.em.nx, self.consistent)
@@ -773,10 +778,6 @@ def _mhe_solver(em: EstimatorModel, intervals: int, samples: int, substeps: int,
         ys.append(em.measure(xs, uu[j], p))
     interval = ca.Function("mhe_interval", [x, uu, p], [xs, ca.vertcat(*ys)])
 
-    X = [ca.SX.sym(f"X{i}", n) for i in range(M + 1)]
-    W = [ca.SX.sym(f"W{i}", n) for i in range(M)]
-    Yh = [ca.SX.sym(f"Yh{i}", 2 * m) for i in range(M)]
-    z = ca.vertcat(*[v for i in range(M) for v in (X[i], W[i], Yh[i])], X[M])
     x_bar = ca.SX.sym("x_bar", n)
     C_inv = ca.SX.sym("C_inv", n, n)
     Y = ca.SX.sym("Y", 2 * M * m)
@@ -786,9 +787,22 @@ def _mhe_solver(em: EstimatorModel, intervals: int, samples: int, substeps: int,
     r_isq = ca.SX.sym("r_isq", 2)
     x_scale = ca.SX.sym("x_scale", n)
     par = ca.vertcat(x_bar, ca.vec(C_inv), Y, U, wgt, p, q_isq, r_isq, x_scale)
+    # The solver's variables s are scaled: z = offset + scale s, with the nodes X_i = x_bar + x_scale s_X, the
+    # noise W_i = x_scale s_W and the predictions Yh_i = Y_i + sigma s_Y, so every variable is O(1) in units of
+    # its own uncertainty.  Unscaled, a field basis put a rock factor (std 1e-4) beside a torque (std 1.8 kN m) in
+    # one QP: a Hessian condition number of ~1e15, and qrqp failed on 1 % of the solves.
+    r_rep = ca.repmat(r_isq, m, 1)
+    offset = ca.vertcat(*[v for i in range(M) for v in (x_bar, ca.SX.zeros(n), Y[2 * m * i:2 * m * (i + 1)])],
+                        x_bar)
+    scale = ca.vertcat(*[v for i in range(M) for v in (x_scale, x_scale, 1.0 / r_rep)], x_scale)
+    s = ca.SX.sym("s", offset.numel())
+    z = offset + scale * s
+    block = 2 * n + 2 * m
+    X = [z[i * block:i * block + n] for i in range(M + 1)]
+    W = [z[i * block + n:i * block + 2 * n] for i in range(M)]
+    Yh = [z[i * block + 2 * n:(i + 1) * block] for i in range(M)]
     res = [C_inv @ (X[0] - x_bar)]
     cons = []
-    r_rep = ca.repmat(r_isq, m, 1)
     for i in range(M):
         x_end, y_hat = interval(X[i], U[i * m:(i + 1) * m], p)
         # Scaled constraints: state gaps in units of x_scale, prediction gaps in noise std.
@@ -799,23 +813,27 @@ def _mhe_solver(em: EstimatorModel, intervals: int, samples: int, substeps: int,
     r = ca.vertcat(*res)
     g = ca.vertcat(*cons)
     f = 0.5 * ca.dot(r, r)
-    H = ca.hessian(f, z)[0]          # constant in z: the Gauss-Newton Hessian
+    H = ca.hessian(f, s)[0]          # constant in s (it depends on the parameters only): the Gauss-Newton Hessian
     lam_f = ca.SX.sym("lam_f")
     lam_g = ca.SX.sym("lam_g", g.numel())
-    hess = ca.Function("nlp_hess_l", [z, par, lam_f, lam_g], [lam_f * H],
+    hess = ca.Function("nlp_hess_l", [s, par, lam_f, lam_g], [lam_f * H],
                        ["x", "p", "lam_f", "lam_g"], ["hess_gamma_x_x"])
     qp_opts = {"print_iter": False, "print_header": False, "print_info": False} if qpsol == "qrqp" else {}
     opts = {"hess_lag": hess, "qpsol": qpsol, "qpsol_options": qp_opts, "max_iter": max_iter,
             "print_header": False, "print_iteration": False, "print_status": False, "print_time": False,
             "error_on_fail": False, "tol_pr": 1e-9, "tol_du": 1e-9, "calc_lam_p": False}
-    solver = ca.nlpsol("mhe", "sqpmethod", {"x": z, "p": par, "f": f, "g": g}, opts)
-    block = 2 * n + 2 * m
+    solver = ca.nlpsol("mhe", "sqpmethod", {"x": s, "p": par, "f": f, "g": g}, opts)
+    scaling = ca.Function("mhe_scaling", [par], [offset, scale], ["p"], ["offset", "scale"])
     lbx = -np.inf * np.ones(z.numel())
     ubx = np.inf * np.ones(z.numel())
     rock = [i * block + em.names.index(ROCK_FACTOR) for i in range(M + 1)]
     lbx[rock], ubx[rock] = 0.05, 20.0
-    _MHE_CACHE[key] = (solver, lbx, ubx, interval)
+    _MHE_CACHE[key] = (solver, lbx, ubx, interval, scaling)
     return _MHE_CACHE[key]
+
+
+#: Why an MHE solve fell back to the EKF (``MHE.counters["failed_<reason>"]``).
+_MHE_FAILURES = ("prior", "non_finite_data", "exception", "non_finite", "gap")
 
 
 class MHE(Estimator):
@@ -839,10 +857,18 @@ class MHE(Estimator):
     :func:`_mhe_solver`) and ``qrqp``, warm-started from the previous solution shifted by one
     interval, at most ``max_iter`` SQP iterations.
 
+    A state whose process noise is zero (the rock factor held at 1 while the disturbance carries the bit-torque
+    error, ``EKF.disturbance``) is not driven by noise: its ``W`` is held at 0 by bounds and left out of the cost.
+    (Weighting it by ``1/sqrt(q)`` with ``q`` floored at 1e-300 put 1e300 on the Gauss-Newton Hessian's diagonal:
+    the QP step was NaN and every solve on a field basis failed with ``nlp_fg`` NaN warnings.)
+
     Between solves the estimate is the last MHE solution propagated by the EKF's cycle (predict +
     update with each new measurement) with the EKF's covariance; before the horizon is full, or when
-    a solve fails (exception, non-finite result, or a shooting gap above ``gap_tolerance``), the
-    estimate is the EKF's (counted in :attr:`counters`).
+    a solve fails, the estimate is the EKF's.  Every failure is counted by its reason in :attr:`counters`
+    (``failed`` in all; ``failed_prior``: the arrival covariance is not positive definite; ``failed_non_finite_data``:
+    a non-finite input to the NLP, which is then not called; ``failed_exception``: the solver raised;
+    ``failed_non_finite``: a non-finite solution; ``failed_gap``: a shooting gap above ``gap_tolerance``) and
+    :attr:`last_failure` says the last one; :meth:`summary` reports them.
 
     Parameters
     ----------
@@ -862,7 +888,13 @@ class MHE(Estimator):
         a tenth of the arrival prior's standard deviation, prediction gaps below a tenth of the
         measurement noise).
     ekf : EKF, optional
-        The internal EKF (its model, noise and gate settings are the MHE's); default ``EKF()``.
+        The internal EKF (its model, noise and gate settings are the MHE's); default
+        ``EKF(string_elements, **ekf_options)``.
+    string_elements : int, optional
+        N of the design model (the internal EKF's: 1, the fitted pendulum; more, the coarse string); default 1, or
+        the given ``ekf``'s.  A value that contradicts the given ``ekf`` raises.
+    ekf_options : dict, optional
+        Options of the internal :class:`EKF` (e.g. ``{"disturbance": True}``), when ``ekf`` is not given.
     qpsol : str
         CasADi QP solver of the SQP (default ``"qrqp"``).
     record : bool
@@ -872,14 +904,26 @@ class MHE(Estimator):
     name = "mhe"
 
     def __init__(self, intervals: int = 40, mhe_every: int = 5, substeps: int = 2, max_iter: int = 2,
-                 gap_tolerance: float = 0.1, ekf: EKF | None = None, qpsol: str = "qrqp", record: bool = False):
+                 gap_tolerance: float = 0.1, ekf: EKF | None = None, qpsol: str = "qrqp", record: bool = False,
+                 string_elements: int | None = None, ekf_options: dict | None = None):
         for label, v in (("intervals", intervals), ("mhe_every", mhe_every), ("substeps", substeps),
                          ("max_iter", max_iter)):
             if not (isinstance(v, int) and v >= 1):
                 raise ValueError(f"{label} = {v!r}: must be an integer >= 1")
+        if not (math.isfinite(gap_tolerance) and gap_tolerance > 0):
+            raise ValueError(f"gap_tolerance = {gap_tolerance!r}: must be finite and > 0")
         self.intervals, self.mhe_every, self.substeps, self.max_iter = intervals, mhe_every, substeps, max_iter
         self.gap_tolerance, self.qpsol = float(gap_tolerance), qpsol
-        self.ekf = ekf if ekf is not None else EKF()
+        if ekf is not None:
+            if ekf_options:
+                raise ValueError("give the internal EKF or its options (ekf_options), not both")
+            if string_elements is not None and string_elements != ekf.string_elements:
+                raise ValueError(f"string_elements = {string_elements!r} contradicts the given EKF's "
+                                 f"{ekf.string_elements}: the MHE runs its EKF's model")
+            self.ekf = ekf
+        else:
+            self.ekf = EKF(string_elements=1 if string_elements is None else string_elements, **(ekf_options or {}))
+        self.string_elements = self.ekf.string_elements
         self.record = record
         self.history: dict[str, list] = {"t": [], "mean": [], "covariance": []}
 
@@ -902,18 +946,26 @@ class MHE(Estimator):
             raise ValueError(f"the EKF's buffer ({ekf.buffer_time:g} s) is shorter than the horizon "
                              f"({samples * ekf.ts:g} s)")
         self.names = ekf.names
-        self.solver, self.lbx, self.ubx, self._interval = _mhe_solver(
+        self.solver, lbx, ubx, self._interval, self._scaling = _mhe_solver(
             ekf.em, self.intervals, self.mhe_every, self.substeps, self.max_iter, self.qpsol)
-        self._q_isq = 1.0 / np.sqrt(np.maximum(np.diag(ekf.Q) * self.mhe_every, 1e-300))
+        # A state without process noise (q = 0: the held rock factor) keeps W = 0 by bounds and has no cost term.
+        q = np.diag(ekf.Q) * self.mhe_every
+        held = ~(q > 0)
+        self._q_isq = np.where(held, 0.0, 1.0 / np.sqrt(np.where(held, 1.0, q)))
+        self.lbx, self.ubx = lbx.copy(), ubx.copy()
+        block = 2 * ekf.n + 2 * self.mhe_every
+        w_held = (np.arange(self.intervals)[:, None] * block + ekf.n + np.flatnonzero(held)[None, :]).ravel()
+        self.lbx[w_held] = self.ubx[w_held] = 0.0
         self._r_isq = 1.0 / np.sqrt(np.diag(ekf.R))
         self._z = None
         self._lam_g = None
         self.x, self.P = ekf.x.copy(), ekf.P.copy()
         self._have_solution = False
         self.counters = {"solves": 0, "failed": 0, "skipped_before_horizon": 0, "iterations": 0,
-                         "max_iter_reached": 0}
+                         "max_iter_reached": 0, **{f"failed_{r}": 0 for r in _MHE_FAILURES}}
         self.solve_times: list[float] = []
         self.last_status = ""
+        self.last_failure = ""
         self.history = {"t": [], "mean": [], "covariance": []}
 
     def update(self, t: float, measurement: Measurement) -> Estimate:
@@ -928,8 +980,10 @@ class MHE(Estimator):
                 self.x, self.P = ekf.x.copy(), ekf.P.copy()
             else:
                 x = self._solve(k)
-                if x is None:
+                if isinstance(x, str):
                     self.counters["failed"] += 1
+                    self.counters[f"failed_{x}"] += 1
+                    self.last_failure = f"t = {t:.2f} s: {x} ({self.last_status})"
                     self.x, self.P = ekf.x.copy(), ekf.P.copy()
                     self._have_solution = False
                 else:
@@ -949,7 +1003,18 @@ class MHE(Estimator):
             self.history["covariance"].append(est.covariance)
         return est
 
-    def _solve(self, k: int) -> np.ndarray | None:
+    def summary(self) -> dict:
+        """The run's solves, fallbacks by reason and solve times [s] (median, 95th percentile, max), JSON-ready."""
+        t = np.asarray(getattr(self, "solve_times", []), float)
+        median, p95, worst = (float(v) for v in np.percentile(t, [50, 95, 100])) if t.size else (None,) * 3
+        return {"estimator": self.name, "string_elements": self.string_elements,
+                "names": list(getattr(self, "names", ())), "counters": dict(getattr(self, "counters", {})),
+                "last_failure": getattr(self, "last_failure", ""), "solve_time_median_s": median,
+                "solve_time_p95_s": p95, "solve_time_max_s": worst,
+                "ekf": self.ekf.summary()}
+
+    def _solve(self, k: int) -> np.ndarray | str:
+        """The estimate at sample ``k`` from one MHE solve, or the failure's reason (one of ``_MHE_FAILURES``)."""
         ekf, n, M, m = self.ekf, self.ekf.n, self.intervals, self.mhe_every
         k0 = k - M * m
         d = ekf.buffered(k0, k)
@@ -957,12 +1022,18 @@ class MHE(Estimator):
         try:
             C_inv = np.linalg.inv(np.linalg.cholesky(0.5 * (P_bar + P_bar.T)))
         except np.linalg.LinAlgError:
-            return None
+            self.last_status = "the arrival covariance is not positive definite"
+            return "prior"
         wgt = (d["use"][1:] * d["accepted"][1:]).astype(float)
         Y = d["y"][1:]
         x_scale = np.sqrt(np.maximum(np.diag(P_bar), 1e-12))
         par = np.concatenate([x_bar, C_inv.ravel(order="F"), Y.ravel(), d["u"][1:], wgt, ekf.p,
                               self._q_isq, self._r_isq, x_scale])
+        if not np.all(np.isfinite(par)):
+            # Never hand the NLP a NaN: CasADi would only warn (nlp_fg) and return a NaN iterate.
+            self.last_status = "non-finite arrival prior, data or weights"
+            self._z = None
+            return "non_finite_data"
         U = d["u"][1:].reshape(M, m)
         if self._z is None:
             # Cold start: the model's open-loop prediction from the arrival prior (feasible, W = 0).
@@ -980,13 +1051,16 @@ class MHE(Estimator):
             x_end, y_hat = self._interval(self._z[-n:], U[-1], ekf.p)
             z0 = np.concatenate([self._z[block:], np.zeros(n), np.asarray(y_hat).ravel(), np.asarray(x_end).ravel()])
             lam0 = np.concatenate([self._lam_g[n + 2 * m:], np.zeros(n + 2 * m)])
+        off, scl = (np.asarray(v).ravel() for v in self._scaling(par))
+        # Bounds in the solver's scaled variables (the scales are positive; held noise stays at 0).
+        lbs, ubs = (self.lbx - off) / scl, (self.ubx - off) / scl
         t0 = _time.perf_counter()
         try:
-            sol = self.solver(x0=z0, p=par, lbx=self.lbx, ubx=self.ubx, lbg=0.0, ubg=0.0, lam_g0=lam0)
+            sol = self.solver(x0=(z0 - off) / scl, p=par, lbx=lbs, ubx=ubs, lbg=0.0, ubg=0.0, lam_g0=lam0)
         except RuntimeError as err:
             self.last_status = str(err)
             self._z = None
-            return None
+            return "exception"
         finally:
             self.solve_times.append(_time.perf_counter() - t0)
         stats = self.solver.stats()
@@ -994,11 +1068,14 @@ class MHE(Estimator):
         self.counters["iterations"] += int(stats.get("iter_count", 0))
         self.last_status = stats.get("return_status", "")
         self.counters["max_iter_reached"] += self.last_status == "Maximum_Iterations_Exceeded"
-        z = np.asarray(sol["x"]).ravel()
+        z = off + scl * np.asarray(sol["x"]).ravel()
         g = np.asarray(sol["g"]).ravel()
-        if not (np.all(np.isfinite(z)) and np.max(np.abs(g), initial=0.0) < self.gap_tolerance):
+        if not (np.all(np.isfinite(z)) and np.all(np.isfinite(g))):
             self._z = None
-            return None
+            return "non_finite"
+        if not np.max(np.abs(g), initial=0.0) < self.gap_tolerance:
+            self._z = None
+            return "gap"
         self._z, self._lam_g = z, np.asarray(sol["lam_g"]).ravel()
         return ekf._clip(z[-n:].copy())
 

@@ -110,6 +110,7 @@ def benchmark_case(payload: tuple) -> dict:
             "trace": {k: np.asarray(v, float).round(6) for k, v in trace.items()},
             "model": outcome.model_name, "controller_name": outcome.controller_name, "limits": r.meta.get("limits"),
             "design_model": outcome.summary.get("design_model"), "plant_model": outcome.summary.get("plant_model"),
+            "estimator_diagnostics": outcome.summary.get("estimator_diagnostics"),
             **({} if record is None else {"draw": record})}
 
 

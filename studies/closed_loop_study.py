@@ -327,6 +327,8 @@ def run_case(case: ClosedLoopCase, loop: ClosedLoop | None = None, progress: boo
     summary["controller"] = case.controller
     summary["estimator"] = case.estimator
     summary["moved_inputs"] = moved_inputs(result, controller, params, summary.get("window_start"))
+    # The estimator's own account of the run (the MHE's failed solves by reason, the EKF's gate), when it gives one.
+    summary["estimator_diagnostics"] = estimator.summary() if hasattr(estimator, "summary") else None
     summary["design_model"], summary["plant_model"] = model_report(
         declared_models(controller, estimator), (case.config(), params), loop.model)
     ordered = {k: summary.get(k) for k in _KEY_ORDER}
@@ -561,7 +563,7 @@ def format_summary(summary: dict) -> str:
     lines = []
     for key, value in summary.items():
         if key in ("stick_threshold", "creep_threshold", "contact_force_threshold", "moved_inputs", "design_model",
-                   "plant_model"):
+                   "plant_model", "estimator_diagnostics"):
             continue
         unit = _UNITS.get(key, "")
         if value is None:

@@ -316,3 +316,73 @@ def test_mhe_bit_speed_error_after_20_s_is_within_3_percent(plant, params):
     # median difference 4.8e-3 rad/s over the samples after 20 s).
     ekf_bit = np.asarray(mhe.ekf.history["mean"])[:, 2]
     assert np.median(np.abs(result["estimate.bit_speed"] - ekf_bit)[result.time > 20.0]) > 1e-3
+
+
+class _FlooredWeightMHE(MHE):
+    """The MHE as it was before the fix: a state without process noise (the held rock factor, q = 0) weighted by
+    ``1/sqrt(max(q, 1e-300))`` = 1e150 in the cost instead of having its noise held at 0."""
+
+    def reset(self, context):
+        super().reset(context)
+        held = self._q_isq == 0.0
+        self._q_isq[held] = 1e150
+        n, block = self.ekf.n, 2 * self.ekf.n + 2 * self.mhe_every
+        w = (np.arange(self.intervals)[:, None] * block + n + np.flatnonzero(held)[None, :]).ravel()
+        self.lbx[w], self.ubx[w] = -np.inf, np.inf
+
+
+def test_mhe_with_a_held_rock_factor_solves_where_a_floored_weight_gave_nan(plant, params):
+    """The field basis' estimator: the disturbance carried, the rock factor held (walk 0).  Weighting its noise by
+    1/sqrt(1e-300) put 1e300 on the Gauss-Newton Hessian: every solve's iterate was NaN (CasADi's ``nlp_fg`` NaN
+    warnings) and fell back to the EKF, so the "MHE" of the field runs was its EKF.  Reproduced here (4 s from rest,
+    40 solves): the old weighting fails every solve, as a counted non-finite result, with the EKF's finite estimate
+    returned; the held noise fails none.  Exact counts: the runs are deterministic."""
+    runs = {}
+    for cls in (_FlooredWeightMHE, MHE):
+        mhe = cls(ekf=EKF(disturbance=True, record=True), record=True)
+        result = plant.run(stiff_pi_controller(params), 4.0, estimator=mhe, seed=2)
+        assert np.all(np.isfinite(result.estimates))
+        runs[cls] = (mhe, result)
+    old, _ = runs[_FlooredWeightMHE]
+    assert old.counters["solves"] == 41 and old.counters["failed"] == 41 == old.counters["failed_non_finite"]
+    assert "non_finite" in old.last_failure and old.summary()["counters"]["failed"] == 41
+    # On a failed solve the estimate is the internal EKF's, bit for bit (the solves are at k = 200, 205, ...).
+    solved = np.arange(200, 401, 5)
+    np.testing.assert_array_equal(np.asarray(old.history["mean"])[solved], np.asarray(old.ekf.history["mean"])[solved])
+    new, result = runs[MHE]
+    assert new.counters["solves"] == 41 and new.counters["failed"] == 0
+    rock = new.names.index(ROCK_FACTOR)
+    assert np.all(np.asarray(new.history["mean"])[:, rock] == pytest.approx(1.0, abs=1e-3))   # held (prior std 1e-4)
+    # and the MHE is not its EKF: it moves the bit speed (measured median 7e-3 rad/s over the solves)
+    mhe_bit = np.asarray(new.history["mean"])[solved, 2]
+    assert np.median(np.abs(mhe_bit - np.asarray(new.ekf.history["mean"])[solved, 2])) > 1e-4
+
+
+def test_mhe_does_not_hand_the_nlp_a_non_finite_prior(plant, params):
+    """A NaN in the arrival prior is reported (``failed_non_finite_data``) before the solver is called, and the
+    estimate is the EKF's."""
+    mhe = MHE()
+    plant.run(stiff_pi_controller(params), 2.05, estimator=mhe, seed=2)      # the horizon is full from k = 200
+    assert mhe.counters["solves"] == 2 and mhe.counters["failed"] == 0
+    ekf = mhe.ekf
+    k = ekf.sample_index
+    ekf._bx[(k - 200) % ekf._cap, 2] = np.nan                                 # the horizon's arrival mean
+    assert mhe._solve(k) == "non_finite_data"
+    assert mhe.counters["solves"] == 2 and "non-finite" in mhe.last_status
+
+
+def test_mhe_takes_the_coarse_string_design_model(params):
+    """``MHE(string_elements=3)`` runs the EKF's 3-element model end to end (states, solves) on a 3-element string
+    plant; the options that contradict a given EKF raise.  A 0.4 s horizon (8 intervals) keeps the test short: the
+    default 40-interval NLP of the 8-state model takes ~5 s to build."""
+    from studies.closed_loop_study import make_estimator
+    mhe = make_estimator("mhe", {"string_elements": 3, "intervals": 8})
+    assert mhe.string_elements == mhe.ekf.string_elements == 3
+    plant3 = ClosedLoop(ModelConfig(coupling="none", top_drive="torque", string_elements=3), params, rig=STEPPED)
+    result = plant3.run(stiff_pi_controller(params), 1.0, estimator=mhe, seed=2)
+    assert mhe.names[:3] == ("top_drive_speed", "twist_1", "pipe_speed_1") and mhe.names[-1] == ROCK_FACTOR
+    assert mhe.counters["solves"] == 13 and mhe.counters["failed"] == 0 and np.all(np.isfinite(result.estimates))
+    with pytest.raises(ValueError, match="contradicts"):
+        MHE(ekf=EKF(), string_elements=3)
+    with pytest.raises(ValueError, match="not both"):
+        MHE(ekf=EKF(), ekf_options={"disturbance": True})
