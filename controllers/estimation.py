@@ -26,6 +26,7 @@ measured figures.
 from __future__ import annotations
 
 import math
+import os
 import time as _time
 from collections import deque
 from dataclasses import dataclass
@@ -963,7 +964,8 @@ class MHE(Estimator):
         self._have_solution = False
         self.counters = {"solves": 0, "failed": 0, "skipped_before_horizon": 0, "iterations": 0,
                          "max_iter_reached": 0, **{f"failed_{r}": 0 for r in _MHE_FAILURES}}
-        self.solve_times: list[float] = []
+        self.solve_times: list[float] = []          # wall [s]: what the real-time budget sees
+        self.solve_cpu_times: list[float] = []      # this process's CPU [s]: the solve's own work on a shared machine
         self.last_status = ""
         self.last_failure = ""
         self.history = {"t": [], "mean": [], "covariance": []}
@@ -1005,12 +1007,18 @@ class MHE(Estimator):
 
     def summary(self) -> dict:
         """The run's solves, fallbacks by reason and solve times [s] (median, 95th percentile, max), JSON-ready."""
-        t = np.asarray(getattr(self, "solve_times", []), float)
-        median, p95, worst = (float(v) for v in np.percentile(t, [50, 95, 100])) if t.size else (None,) * 3
+        def stats(times):
+            t = np.asarray(times, float)
+            return tuple(float(v) for v in np.percentile(t, [50, 95, 100])) if t.size else (None,) * 3
+
+        median, p95, worst = stats(getattr(self, "solve_times", []))
+        cpu_median, cpu_p95, cpu_max = stats(getattr(self, "solve_cpu_times", []))
         return {"estimator": self.name, "string_elements": self.string_elements,
                 "names": list(getattr(self, "names", ())), "counters": dict(getattr(self, "counters", {})),
                 "last_failure": getattr(self, "last_failure", ""), "solve_time_median_s": median,
-                "solve_time_p95_s": p95, "solve_time_max_s": worst,
+                "solve_time_p95_s": p95, "solve_time_max_s": worst, "solve_cpu_time_median_s": cpu_median,
+                "solve_cpu_time_p95_s": cpu_p95, "solve_cpu_time_max_s": cpu_max,
+                "load_average": list(os.getloadavg()) if hasattr(os, "getloadavg") else None,
                 "ekf": self.ekf.summary()}
 
     def _solve(self, k: int) -> np.ndarray | str:
@@ -1054,7 +1062,7 @@ class MHE(Estimator):
         off, scl = (np.asarray(v).ravel() for v in self._scaling(par))
         # Bounds in the solver's scaled variables (the scales are positive; held noise stays at 0).
         lbs, ubs = (self.lbx - off) / scl, (self.ubx - off) / scl
-        t0 = _time.perf_counter()
+        t0, c0 = _time.perf_counter(), _time.process_time()
         try:
             sol = self.solver(x0=(z0 - off) / scl, p=par, lbx=lbs, ubx=ubs, lbg=0.0, ubg=0.0, lam_g0=lam0)
         except RuntimeError as err:
@@ -1063,6 +1071,7 @@ class MHE(Estimator):
             return "exception"
         finally:
             self.solve_times.append(_time.perf_counter() - t0)
+            self.solve_cpu_times.append(_time.process_time() - c0)
         stats = self.solver.stats()
         self.counters["solves"] += 1
         self.counters["iterations"] += int(stats.get("iter_count", 0))
