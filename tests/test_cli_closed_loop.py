@@ -25,6 +25,7 @@ def test_json_keys_and_files(cli, tmp_path):
     data = json.loads(stdout)
     assert ISSUE_KEYS <= set(data)
     assert data["estimator_bit_speed_rms_error"] is None and data["fallback_steps"] == 0
+    assert data["estimator_diagnostics"] is None                    # an estimator's own account, when it runs one
     # the mud circulates for every strategy: the rig's drilling flow, and its pump energy
     assert data["mean_flow_lps"] == pytest.approx(30.0) and data["pump_energy_J"] > 0
     for name in ("closed_loop.npz", "closed_loop.json", "closed_loop_plant.npz", "summary.json", "closed_loop.png"):

@@ -12,6 +12,7 @@ noise.  Figures quoted in comments were measured with these seeds
 from __future__ import annotations
 
 import dataclasses
+import json
 
 import casadi as ca
 import numpy as np
@@ -382,6 +383,9 @@ def test_mhe_takes_the_coarse_string_design_model(params):
     result = plant3.run(stiff_pi_controller(params), 1.0, estimator=mhe, seed=2)
     assert mhe.names[:3] == ("top_drive_speed", "twist_1", "pipe_speed_1") and mhe.names[-1] == ROCK_FACTOR
     assert mhe.counters["solves"] == 13 and mhe.counters["failed"] == 0 and np.all(np.isfinite(result.estimates))
+    summary = json.loads(json.dumps(mhe.summary(), allow_nan=False))      # the run's estimator_diagnostics
+    assert summary["string_elements"] == 3 and summary["counters"]["solves"] == 13
+    assert 0 < summary["solve_cpu_time_median_s"] <= summary["solve_cpu_time_max_s"]
     with pytest.raises(ValueError, match="contradicts"):
         MHE(ekf=EKF(), string_elements=3)
     with pytest.raises(ValueError, match="not both"):
