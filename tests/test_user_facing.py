@@ -266,3 +266,7 @@ def test_the_coarse_string_strategy_file_reaches_the_nmpc_and_the_ekf():
     n3 = strategies["nmpc-speed-n3"]
     assert n3.options == {"string_elements": 3} and n3.estimator_options == {"string_elements": 3}
     assert strategies["nmpc-speed"].options == {}
+    mhe = strategies["nmpc-speed-n3-mhe"]                 # the MHE on the same model (docs/robustness.md)
+    assert mhe.estimator == "mhe" and mhe.estimator_options == {"string_elements": 3} == mhe.options
+    from studies.closed_loop_study import make_estimator
+    assert make_estimator(mhe.estimator, mhe.estimator_options).ekf.string_elements == 3
