@@ -327,14 +327,26 @@ def run_case(case: ClosedLoopCase, loop: ClosedLoop | None = None, progress: boo
     summary["controller"] = case.controller
     summary["estimator"] = case.estimator
     summary["moved_inputs"] = moved_inputs(result, controller, params, summary.get("window_start"))
-    # The estimator's own account of the run (the MHE's failed solves by reason, the EKF's gate), when it gives one.
-    summary["estimator_diagnostics"] = estimator.summary() if hasattr(estimator, "summary") else None
+    summary["estimator_diagnostics"] = estimator_diagnostics(estimator)
     summary["design_model"], summary["plant_model"] = model_report(
         declared_models(controller, estimator), (case.config(), params), loop.model)
     ordered = {k: summary.get(k) for k in _KEY_ORDER}
     ordered.update({k: v for k, v in summary.items() if k not in ordered})
     return CaseOutcome(case, result, ordered, display_name(controller, case.controller), loop.model.name,
                        setpoint)
+
+
+def estimator_diagnostics(estimator) -> dict | None:
+    """The estimator's own account of the run (``summary()``: the MHE's failed solves by reason and its solve times,
+    the EKF's gate), ``None`` for one without it; a user's summary that raises or is no dict is reported, not lost."""
+    summary = getattr(estimator, "summary", None)
+    if not callable(summary):
+        return None
+    try:
+        out = summary()
+    except Exception as err:  # the run's result is never lost to its diagnostics
+        return {"error": f"{type(err).__name__}: {err}"}
+    return out if isinstance(out, dict) else {"summary": str(out)}
 
 
 def declared_models(controller, estimator, basis=None, bit_rock: str = "tucker-wang") -> dict:

@@ -390,3 +390,22 @@ def test_mhe_takes_the_coarse_string_design_model(params):
         MHE(ekf=EKF(), string_elements=3)
     with pytest.raises(ValueError, match="not both"):
         MHE(ekf=EKF(), ekf_options={"disturbance": True})
+
+
+def test_estimator_diagnostics_never_lose_a_run():
+    """A run's ``estimator_diagnostics``: the estimator's ``summary()``, ``None`` without one, and a user's summary
+    that raises or is no dict reported as such."""
+    from studies.closed_loop_study import estimator_diagnostics
+
+    class Raises:
+        def summary(self):
+            raise RuntimeError("boom")
+
+    class Text:
+        def summary(self):
+            return "fine"
+
+    assert estimator_diagnostics(None) is None and estimator_diagnostics(object()) is None
+    assert estimator_diagnostics(Raises()) == {"error": "RuntimeError: boom"}
+    assert estimator_diagnostics(Text()) == {"summary": "fine"}
+    assert estimator_diagnostics(MHE(string_elements=2))["string_elements"] == 2
