@@ -377,12 +377,18 @@ def test_mhe_takes_the_coarse_string_design_model(params):
     plant; the options that contradict a given EKF raise.  A 0.4 s horizon (8 intervals) keeps the test short: the
     default 40-interval NLP of the 8-state model takes ~5 s to build."""
     from studies.closed_loop_study import make_estimator
-    mhe = make_estimator("mhe", {"string_elements": 3, "intervals": 8})
+    mhe = make_estimator("mhe", {"string_elements": 3, "intervals": 8, "record": True})
     assert mhe.string_elements == mhe.ekf.string_elements == 3
     plant3 = ClosedLoop(ModelConfig(coupling="none", top_drive="torque", string_elements=3), params, rig=STEPPED)
     result = plant3.run(stiff_pi_controller(params), 1.0, estimator=mhe, seed=2)
     assert mhe.names[:3] == ("top_drive_speed", "twist_1", "pipe_speed_1") and mhe.names[-1] == ROCK_FACTOR
     assert mhe.counters["solves"] == 13 and mhe.counters["failed"] == 0 and np.all(np.isfinite(result.estimates))
+    # Each solve's bit speed is within 3 sigma of the truth (sigma ~0.017 rad/s; measured at most 3.2e-4 rad/s off:
+    # the design model is the plant's structure from the handbook string, 4 % off in stiffness).
+    solved = np.arange(40, 101, 5)
+    b = mhe.names.index("bit_speed")
+    off = np.abs(np.asarray(mhe.history["mean"])[solved, b] - result["bit_speed"][solved])
+    assert np.all(off < 3.0 * result.estimate_std[solved, b])
     summary = json.loads(json.dumps(mhe.summary(), allow_nan=False))      # the run's estimator_diagnostics
     assert summary["string_elements"] == 3 and summary["counters"]["solves"] == 13
     assert 0 < summary["solve_cpu_time_median_s"] <= summary["solve_cpu_time_max_s"]
