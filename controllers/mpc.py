@@ -50,8 +50,8 @@ from toolbox.design_model import DesignModel, design_model
 from toolbox.rig import DiscretePI, rate_limit
 
 from .base import Command, ControlContext, Controller, Estimate, Measurement
-from .prediction import (DISTURBANCE_ESTIMATE, PredictionModel, PressureTable, TableGrid,
-                         build_prediction_model)
+from .prediction import (DISTURBANCE_ESTIMATE, FRICTION_SCALE_ESTIMATE, PredictionModel, PressureTable, TableGrid,
+                         BufferedFunction, build_prediction_model, compiled, compiler_available)
 from .speed_control import softspeed_tuning
 
 __all__ = ["NMPCSettings", "NMPCController", "SoftSpeedFallback", "StepRecord", "nmpc_controller",
@@ -68,6 +68,11 @@ SOLVERS = ("ipopt", "rti", "sqp", "fatrop")
 #: on the bound: an interior point (IPOPT, fatrop) ends 0.01-0.08 L/s inside its bounds.
 FLOW_SNAP = 1e-4
 QP_SOLVERS = ("qrqp", "osqp", "hpipm")
+
+#: The clocks a solve's budget can be measured on (``NMPCSettings.budget_clock``): the process's CPU time or the wall.
+CLOCKS = {"cpu": time.process_time, "wall": time.perf_counter}
+#: IPOPT's return status when it stopped at its time limit, per clock.
+_IPOPT_TIME_OUT = {"cpu": "Maximum_CpuTime_Exceeded", "wall": "Maximum_WallTime_Exceeded"}
 
 
 @dataclass(frozen=True)
@@ -106,8 +111,17 @@ class NMPCSettings:
     tolerance : float
         Convergence tolerance of ``ipopt``/``fatrop``/``sqp`` (default 1e-6, on the scaled NLP).
     time_budget : float or None
-        Wall-time budget of one solve [s]; ``None``: one controller sample.  A slower solve is a time-out
-        and falls back (its command would arrive too late on a rig).
+        Budget of one solve [s] on the ``budget_clock``; ``None``: one controller sample.  A slower solve is a
+        time-out and falls back (its command would arrive too late on a rig).
+    budget_clock : {"cpu", "wall"}
+        The clock the budget is measured on.  ``cpu`` (default): the process's CPU time
+        (``time.process_time``; IPOPT's ``max_cpu_time``) -- what the solve costs on a dedicated core, the same
+        whatever else runs on the machine, so a simulated benchmark's verdicts do not change with the load (on
+        the shared 2-core machine wall-time budgets gave 893 time-outs from load alone in one study,
+        docs/robustness.md).  ``wall``: elapsed time (``time.perf_counter``; IPOPT's ``max_wall_time``) -- the
+        real deadline of a rig or a hardware-in-the-loop run, where the controller has its core.  The CPU time
+        sums the process's threads: with a multi-threaded linear solver or BLAS it exceeds the wall time of a
+        dedicated multi-core machine (the solvers here -- MUMPS sequential, HPIPM, qrqp, OSQP -- run on one thread).
     substeps : int or None
         RK4 substeps per shooting interval; ``None``: enough for ``h |lambda_max| <= 2.5`` at
         ``stiffness_rock_factor`` (the bit-rock law near zero speed is the stiff part).
@@ -120,6 +134,10 @@ class NMPCSettings:
         tabulated model at every stage.
     string_elements : int
         N of the prediction model's string (default 1, the paper's pendulum).
+    string_friction : bool
+        The prediction model carries the basis string's along-string contact friction on its nodes
+        (:func:`toolbox.design_model.design_model`'s ``friction``; default ``False``: measured worse on
+        ``field-deviated-5km``, docs/robustness.md).
     speed_window : (float, float)
         The driller's window of the speed reference [rad/s] (default 30-200 rpm).
     bit_speed_floor : float
@@ -167,10 +185,12 @@ class NMPCSettings:
     max_iter: int = 100
     tolerance: float = 1e-6
     time_budget: float | None = None
+    budget_clock: str = "cpu"
     substeps: int | None = None
     stiffness_rock_factor: float = 1.5
     hold_excess: bool = True
     string_elements: int = 1
+    string_friction: bool = False
     speed_window: tuple[float, float] = (30.0 * RPM, 200.0 * RPM)
     bit_speed_floor: float = 1.0
     min_flow: float | None = None
@@ -209,6 +229,10 @@ class NMPCSettings:
             raise ValueError(f"max_iter = {self.max_iter!r}: must be an integer >= 1")
         if self.substeps is not None and not (isinstance(self.substeps, int) and self.substeps >= 1):
             raise ValueError(f"substeps = {self.substeps!r}: must be None or an integer >= 1")
+        if self.budget_clock not in CLOCKS:
+            raise ValueError(f"budget_clock = {self.budget_clock!r}: must be one of {', '.join(CLOCKS)}")
+        if self.string_friction not in (True, False):
+            raise ValueError(f"string_friction = {self.string_friction!r}: must be true or false")
         if self.time_budget is not None and not (math.isfinite(self.time_budget) and self.time_budget > 0):
             raise ValueError(f"time_budget = {self.time_budget!r} s: must be None or finite and > 0")
         if self.min_flow is not None and not (math.isfinite(self.min_flow) and self.min_flow >= 0):
@@ -230,11 +254,15 @@ class StepRecord:
     solver_status : str
         The solver's return status (or why it did not run).
     solve_time : float
-        Wall time of the solve [s] (NaN when it did not run).
+        Time of the solve [s] on the budget's clock (NaN when it did not run).
     iterations : int
         Solver iterations (-1 when it did not run).
     reason : str
         Why the step fell back (empty when ok).
+    clock : str
+        The budget's clock, ``"cpu"`` or ``"wall"`` (:attr:`NMPCSettings.budget_clock`).
+    wall_time : float
+        Wall time of the solve [s] (NaN when it did not run), whatever the clock.
     """
 
     t: float
@@ -243,6 +271,8 @@ class StepRecord:
     solve_time: float
     iterations: int
     reason: str = ""
+    clock: str = "cpu"
+    wall_time: float = math.nan
 
 
 # ------------------------------------------------------------------------------------------------
@@ -318,7 +348,7 @@ class _OCP:
                  s: NMPCSettings, torque_limit: float, pressure_rating: float, floor: float):
         # fatrop takes the initial state as a constraint of stage 0; the others fix z_0 by its bounds
         self.init_constraint = s.solver == "fatrop"
-        self.pm, self.N, self.Ts = pm, N, Ts
+        self.pm, self.N, self.Ts, self.substeps, self.hold_excess = pm, N, Ts, substeps, s.hold_excess
         nz, nv, npar = pm.nz, self.NV, pm.model.p.numel()
         self.nz, self.npar = nz, npar
         F = pm.shooting_function(Ts, substeps, hold_excess=s.hold_excess)
@@ -337,6 +367,7 @@ class _OCP:
         iq = pm.index("flow")
         w, g, lbg, ubg, eq = [], [], [], [], []
         residuals, other = [], 0
+        shoot: list = []
         self.g_gap, self.g_path = [], []
         sizes = [0]
 
@@ -354,7 +385,9 @@ class _OCP:
         self.g_init = add((Z[0] - z_init) / self.zscale, 0.0, 0.0, True) if self.init_constraint else np.arange(0)
         for k in range(N):
             w += [Zs[k], Vs[k]]
-            self.g_gap.append(add((Z[k + 1] - F(Z[k], V[k][:2], p_model)) / self.zscale, 0.0, 0.0, True))
+            # the gap through a placeholder of the shooting map's value (RTIStep linearises it apart)
+            shoot.append(ca.SX.sym(f"F{k}", nz))
+            self.g_gap.append(add((Z[k + 1] - shoot[k]) / self.zscale, 0.0, 0.0, True))
             if k >= 1:
                 y = sig(Z[k], p_model)
                 bit, td, demand = y[0], y[1], y[2]
@@ -382,7 +415,10 @@ class _OCP:
         self.x = x
         self.p = ca.vertcat(z_init, p_model, target)
         self.f = ca.sumsqr(R) + other
-        self.g = ca.vertcat(*g)
+        # g_shoot: the constraints with the shooting map's values as the symbols `shoot` (N of them, nz each)
+        self.g_shoot, self.shoot = ca.vertcat(*g), ca.vertcat(*shoot)
+        self.g = ca.substitute(self.g_shoot, self.shoot, ca.vertcat(*[F(Z[k], V[k][:2], p_model) for k in range(N)]))
+        self.Z, self.V, self.p_model = Z, V, p_model
         self.lbg, self.ubg = np.concatenate(lbg), np.concatenate(ubg)
         self.equality = eq
         self.nx = int(x.numel())
@@ -417,7 +453,8 @@ class _OCP:
             ipopt = {"print_level": 0, "sb": "yes", "max_iter": s.max_iter, "tol": s.tolerance,
                      "acceptable_tol": 1e-4, "warm_start_init_point": "yes",
                      "warm_start_bound_push": 1e-6, "warm_start_mult_bound_push": 1e-6,
-                     "mu_init": 1e-3, "max_wall_time": float(budget), "linear_solver": "mumps"}
+                     "mu_init": 1e-3, "linear_solver": "mumps",
+                     ("max_cpu_time" if s.budget_clock == "cpu" else "max_wall_time"): float(budget)}
             opts = dict(common, ipopt=ipopt)
             return ca.nlpsol("nmpc_ipopt", "ipopt", nlp, opts)
         if s.solver == "fatrop":
@@ -445,7 +482,8 @@ class _OCP:
                     print_status=False)
         solver = ca.nlpsol(f"nmpc_{s.solver}", "sqpmethod", nlp, opts)
         if s.solver == "rti":
-            self.rti = RTIStep(solver, self.g.numel(), s.qpsol, qp_opts)
+            self.qp_opts = qp_opts
+            self.rti = RTIStep(self, solver, s.qpsol, qp_opts)
         return solver
 
 
@@ -454,32 +492,75 @@ class RTIStep:
 
     ``sqpmethod`` (max_iter 1, no line search) linearises at the guess, solves one QP, takes the full step and then
     linearises again at the new point to test convergence -- a second evaluation of the constraint Jacobian that
-    an RTI step throws away -- and copies its work vectors around the QP.  Here the linearisation is one call of
-    ``sqpmethod``'s own functions (``nlp_jac_fg``, ``nlp_hess_l``: ``x, p -> g, dg/dx, df/dx, H_GN``) and the QP
+    an RTI step throws away -- and copies its work vectors around the QP.  Here the step is one linearisation and
     the same ``conic`` with the same options:
 
         min_dx  1/2 dx' H dx + grad_f' dx   s.t.  lbg - g <= J dx <= ubg - g,  lbx - x <= dx <= ubx - x
 
-    and ``x+ = x + dx``, the multipliers the QP's (the full step).  ``tests/test_mpc.py`` checks that the step
-    equals ``sqpmethod``'s (1e-9 relative) along a closed loop.
+    and ``x+ = x + dx``, the multipliers the QP's (the full step).
+
+    The linearisation is one CasADi Function, ``rti_linearise: (x, p) -> (g, J, grad_f, H)``, called through its
+    buffer.  With a C compiler, the shooting map with its Jacobians over the N intervals
+    (:meth:`PredictionModel.shooting_sensitivity`: one RK4 substep kernel mapped over the intervals, compiled
+    once per machine and cached on disk) feeds a small SX function that assembles the constraints, their
+    Jacobian and the cost's gradient with the map's values and Jacobians in place of the symbolic map
+    (``_OCP.g_shoot``), and ``sqpmethod``'s ``nlp_jac_fg`` -- the whole Jacobian differentiated through the
+    unrolled RK4 steps, 383 k instructions in the virtual machine -- is not called (3.8x less time, measured by
+    ``stickslip bench mpc``).  Without a compiler it is ``nlp_jac_fg``.  ``H`` is ``sqpmethod``'s own Gauss-Newton
+    Hessian (``nlp_hess_l``).
+    not called.  ``tests/test_mpc.py`` checks that the step equals ``sqpmethod``'s to rounding along a closed loop.
     """
 
-    def __init__(self, solver: ca.Function, ng: int, qpsol: str, qp_opts: dict):
-        x = ca.MX.sym("x", solver.size1_in("x0"))
-        p = ca.MX.sym("p", solver.size1_in("p"))
-        jac_fg, hess_l = solver.get_function("nlp_jac_fg"), solver.get_function("nlp_hess_l")
-        _, grad, g, jac = jac_fg(x, p)
-        hess = hess_l(x, p, 1.0, ca.DM.zeros(ng))       # Gauss-Newton: the constraints' multipliers do not enter
+    def __init__(self, ocp: "_OCP", solver: ca.Function, qpsol: str, qp_opts: dict):
+        N, nz = ocp.N, ocp.nz
+        hess_l = solver.get_function("nlp_hess_l")
+        if compiler_available():
+            dF = compiled(ocp.pm.shooting_sensitivity(ocp.Ts, ocp.substeps, ocp.hold_excess).map(N))
+            F = ocp.pm.shooting_function(ocp.Ts, ocp.substeps, ocp.hold_excess)
+            assemble = self._assembly(ocp, F.sparsity_jac(0, 0), F.sparsity_jac(1, 0))
+        x = ca.MX.sym("x", ocp.nx)
+        p = ca.MX.sym("p", ocp.p.numel())
+        if compiler_available():
+            Z = ca.reshape(x[ocp.iz.ravel().tolist()], nz, N + 1) * ca.repmat(ca.DM(ocp.zscale), 1, N + 1)
+            V = ca.reshape(x[ocp.iv[:, :2].ravel().tolist()], 2, N) * ca.repmat(ca.DM(ocp.vscale[:2]), 1, N)
+            Fv, A, B = dF(Z[:, :N], V, p[nz:nz + ocp.npar])
+            g, jac, grad = assemble(x, p, Fv, A, B)
+        else:       # the mapped kernel in the virtual machine (2.5 ms) is slower than sqpmethod's own Jacobian (1.6 ms)
+            _, grad, g, jac = solver.get_function("nlp_jac_fg")(x, p)
+        hess = hess_l(x, p, 1.0, ca.DM.zeros(ocp.g.numel()))   # Gauss-Newton: the constraints' multipliers do not enter
         self.linearise = ca.Function("rti_linearise", [x, p], [g, jac, grad, hess], ["x", "p"],
                                      ["g", "jac_g", "grad_f", "hess"])
-        self.qp = ca.conic("rti_qp", qpsol, {"h": hess_l.sparsity_out(0), "a": jac_fg.sparsity_out(3)}, qp_opts)
+        self.qp = ca.conic("rti_qp", qpsol, {"h": hess_l.sparsity_out(0), "a": self.linearise.sparsity_out(1)}, qp_opts)
+        # through its buffer (a plain call converts every input and output, 30-80 us a call).  The QP is called
+        # plainly: through a buffer, HPIPM's interface returned other solutions after some steps of a closed loop
+        self._linearise = BufferedFunction(self.linearise)
+        self._sparsity = {name: self.linearise.sparsity_out(name) for name in ("jac_g", "hess")}
+
+    @staticmethod
+    def _assembly(ocp: "_OCP", sp_z: ca.Sparsity, sp_v: ca.Sparsity) -> ca.Function:
+        """``(x, p, F (nz, N), A (nz, nz N), B (nz, 2 N)) -> (g, J, grad_f)``: the OCP's constraints with the shooting
+        map's values ``F``, and their Jacobian with the map's Jacobians ``A = dF/dz``, ``B = dF/dv`` (unscaled, on the
+        map's structural sparsity ``sp_z``, ``sp_v``: the QP keeps ``sqpmethod``'s sparsity)."""
+        N, nz = ocp.N, ocp.nz
+        Fv, A, B = ca.SX.sym("F", nz, N), ca.SX.sym("A", nz, nz * N), ca.SX.sym("B", nz, 2 * N)
+        rz, cz = sp_z.get_triplet()
+        rv, cv = sp_v.get_triplet()
+        linear = []
+        for k in range(N):
+            Ak = ca.SX(sp_z, ca.vertcat(*[A[i, k * nz + j] for i, j in zip(rz, cz)]))
+            Bk = ca.SX(sp_v, ca.vertcat(*[B[i, k * 2 + j] for i, j in zip(rv, cv)]))
+            linear.append(ca.mtimes(Ak, ocp.Z[k]) + ca.mtimes(Bk, ocp.V[k][:2]))    # the map's first-order part
+        g = ca.substitute(ocp.g_shoot, ocp.shoot, ca.vec(Fv))
+        jac = ca.jacobian(ca.substitute(ocp.g_shoot, ocp.shoot, ca.vertcat(*linear)), ocp.x)
+        return ca.Function("rti_assemble", [ocp.x, ocp.p, Fv, A, B], [g, jac, ca.gradient(ocp.f, ocp.x)],
+                           ["x", "p", "F", "A", "B"], ["g", "jac_g", "grad_f"])
 
     def __call__(self, x0: np.ndarray, p: np.ndarray, lbx: np.ndarray, ubx: np.ndarray, lbg: np.ndarray,
                  ubg: np.ndarray) -> tuple[bool, str, np.ndarray, np.ndarray, np.ndarray]:
         """``(ok, status, x+, lam_x, lam_g)`` from the guess ``x0`` (scaled variables, as the NLP's)."""
-        g, jac, grad, hess = self.linearise(x0, p)
-        g = g.full().ravel()
-        sol = self.qp(h=hess, g=grad, a=jac, lba=lbg - g, uba=ubg - g, lbx=lbx - x0, ubx=ubx - x0)
+        g, jac, grad, hess = self._linearise(x0, p)
+        sol = self.qp(h=ca.DM(self._sparsity["hess"], hess), g=grad, a=ca.DM(self._sparsity["jac_g"], jac),
+                      lba=lbg - g, uba=ubg - g, lbx=lbx - x0, ubx=ubx - x0)
         stats = self.qp.stats()
         # sqpmethod's status after its single iteration (its QP's failure flag is all it reads either)
         status = "Maximum_Iterations_Exceeded" if stats.get("success", False) else \
@@ -543,7 +624,7 @@ class NMPCController(Controller):
     def declare(self, basis: DesignBasis, bit_rock: str = "tucker-wang") -> DesignModel:
         """The design model this controller predicts with, from the design basis (``settings.string_elements``: 1,
         the fitted pendulum; more, the coarse string: :func:`toolbox.design_model.design_model`)."""
-        return design_model(basis, self.settings.string_elements, bit_rock, "speed-loop")
+        return design_model(basis, self.settings.string_elements, bit_rock, "speed-loop", self.settings.string_friction)
 
     def reset(self, context: ControlContext) -> None:
         s = self.settings
@@ -572,7 +653,8 @@ class NMPCController(Controller):
         self.design_model = dm = self.declare(context.design, context.config.bit_rock)
         self.pm = build_prediction_model(dm.params, context.config.bit_rock, context.tool,
                                          max_flow=max(context.rated_flow, 1e-3),
-                                         string_elements=dm.config.string_elements, grid=self.grid)
+                                         string_elements=dm.config.string_elements, grid=self.grid,
+                                         lumped_friction=dm.config.lumped_friction)
         self.substeps = s.substeps or self.pm.stable_substeps(Ts, rock_factor=s.stiffness_rock_factor,
                                                               max_flow=self.q_max)
         self.pressure = PressureTable(context.standpipe_pressure, pump.max_flow)
@@ -589,6 +671,7 @@ class NMPCController(Controller):
         self.ocp, self.solver = cached
         self.p_model = self.pm.parameter_vector(1.0)
         self._disturbance = 0.0       # [N m] the estimate's bit-torque disturbance of the current step
+        self._friction_scale = 1.0    # [-] the estimate's scale on the along-string friction of the current step
         self.kp = context.params["speed_loop_gain"]
         self.limit = context.params["motor_torque_limit"]
         self.fallback = SoftSpeedFallback(context, d, s.speed_window)
@@ -635,6 +718,7 @@ class NMPCController(Controller):
             fixed.append(np.array([(r1 - r) / Ts, (q1 - q) / Ts]))
             r, q = r1, q1
         reason, status_text, solve_time, iterations = "", "not run", math.nan, -1
+        self._wall_time = math.nan
         cmd_ref = cmd_flow = None
         z0 = None
         if estimate is None:
@@ -651,6 +735,8 @@ class NMPCController(Controller):
             rock = estimate["rock_factor"]
             # offset-free: an estimated torque on the bit, when the estimator carries one, is held over the horizon
             self._disturbance = estimate[DISTURBANCE_ESTIMATE] if DISTURBANCE_ESTIMATE in estimate.names else 0.0
+            # ... and a scale on the design model's along-string friction, when it carries one
+            self._friction_scale = estimate[FRICTION_SCALE_ESTIMATE] if FRICTION_SCALE_ESTIMATE in estimate.names else 1.0
             z0 = np.r_[x0, self._ref_now, measurement.flow]
             if not (np.all(np.isfinite(z0)) and math.isfinite(rock) and rock > 0 and math.isfinite(self._disturbance)):
                 reason = "non-finite estimate"
@@ -659,10 +745,11 @@ class NMPCController(Controller):
             try:
                 ok, status_text, solve_time, iterations, sol = self._solve(z0, fixed, targets, t, rock_factor=rock)
                 if not ok:
-                    reason = (f"time-out: {status_text}" if status_text == "Maximum_WallTime_Exceeded"
+                    reason = (f"time-out: {status_text}" if status_text in _IPOPT_TIME_OUT.values()
                               else f"solver: {status_text}")
                 elif solve_time > self.budget:
-                    reason = f"time-out: {solve_time * 1e3:.1f} ms > {self.budget * 1e3:.0f} ms"
+                    reason = (f"time-out: {solve_time * 1e3:.1f} ms > {self.budget * 1e3:.0f} ms "
+                              f"({self.settings.budget_clock} time)")
                 else:
                     zc = sol[self.ocp.iz[d + 1]]
                     cmd_ref, cmd_flow = float(zc[self.pm.index("speed_reference")]), float(zc[self.pm.index("flow")])
@@ -689,7 +776,8 @@ class NMPCController(Controller):
             cmd_flow = None
         self._in_flight.append((cmd_ref, cmd_flow))
         self._last_flow_target = cmd_flow
-        self.log.append(StepRecord(t, status, status_text, solve_time, iterations, reason))
+        self.log.append(StepRecord(t, status, status_text, solve_time, iterations, reason, self.settings.budget_clock,
+                                   self._wall_time))
         return Command(speed_reference=cmd_ref, flow=cmd_flow, status=status,
                        solve_time=None if math.isnan(solve_time) else solve_time,
                        info={"solver_status": status_text, "iterations": iterations, "reason": reason})
@@ -734,10 +822,13 @@ class NMPCController(Controller):
         rig, Ts = self._ctx.rig, self.Ts
         r1 = rate_limit(r, min(max(target_r, 0.0), rig.drive.max_speed_reference), rig.drive.speed_reference_rate_limit,
                         Ts)
-        p = rig.pump
-        q1 = min(rate_limit(q, min(max(target_q, p.minimum_flow), p.max_flow), p.flow_rate_limit, Ts),
-                 self._ctx.rated_flow)
-        return r1, q1
+        return r1, self._propagate_flow(q, target_q)
+
+    def _propagate_flow(self, q: float, target_q: float) -> float:
+        """The flow one controller sample later under the pump's range and rate limits and the rated flow."""
+        p = self._ctx.rig.pump
+        return min(rate_limit(q, min(max(target_q, p.minimum_flow), p.max_flow), p.flow_rate_limit, self.Ts),
+                   self._ctx.rated_flow)
 
     def _advance_mirror(self, t: float, measurement: Measurement) -> None:
         if self._ref_now is None:                # first step: the drive's reference starts at the top drive's speed
@@ -770,21 +861,20 @@ class NMPCController(Controller):
         if self.drive_flow:             # (nmpc-speed: the held flow is fixed through its rates below)
             lbx[ocp.iz[1:, iq]] = np.minimum(self.q_min, q + qrate * n * Ts) - 1e-12
             ubx[ocp.iz[1:, iq]] = np.maximum(self.q_max, q - qrate * n * Ts) + 1e-12
-        for k in range(N):
-            iv = ocp.iv[k]
-            if k < d:
-                lbx[iv[:2]] = ubx[iv[:2]] = fixed[k]
-                lbx[iv[2]] = ubx[iv[2]] = 0.0
-            else:
-                lbx[iv[0]], ubx[iv[0]] = -rate, rate
-                if self.drive_flow:
-                    lbx[iv[1]], ubx[iv[1]] = -qrate, qrate
-                else:
-                    tq = self._ctx.flow_setpoint(self._t_last + k * Ts)
-                    _, q1 = self._propagate(r, q, r, tq)
-                    lbx[iv[1]] = ubx[iv[1]] = (q1 - q) / Ts
-                    q = q1
-                lbx[iv[2]], ubx[iv[2]] = 0.0, (0.0 if k == 0 else np.inf)
+        for k in range(d):                   # the commands in flight: fixed rates, no slack
+            lbx[ocp.iv[k, :2]] = ubx[ocp.iv[k, :2]] = fixed[k]
+        free = ocp.iv[d:]
+        lbx[free[:, 0]], ubx[free[:, 0]] = -rate, rate
+        if self.drive_flow:
+            lbx[free[:, 1]], ubx[free[:, 1]] = -qrate, qrate
+        else:                                # the flow the runner holds, rate-limited towards its set point
+            rates = np.empty(N - d)
+            for j, k in enumerate(range(d, N)):
+                q1 = self._propagate_flow(q, self._ctx.flow_setpoint(self._t_last + k * Ts))
+                rates[j], q = (q1 - q) / Ts, q1
+            lbx[free[:, 1]] = ubx[free[:, 1]] = rates
+        lbx[ocp.iv[:, 2]], ubx[ocp.iv[:, 2]] = 0.0, np.inf
+        ubx[ocp.iv[:max(d, 1), 2]] = 0.0     # no slack in flight nor at the first node
         return lbx, ubx
 
     def _initial_guess(self, z0: np.ndarray, fixed: list, targets: np.ndarray, rock: float,
@@ -816,12 +906,13 @@ class NMPCController(Controller):
         if lbx is not None:
             V = np.clip(V, lbx[ocp.iv], ubx[ocp.iv])
         if "rollout" not in self._cache:
-            F = pm.shooting_function(Ts, self.substeps, hold_excess=self.settings.hold_excess)
-            self._cache["rollout"] = F.mapaccum("rollout", N)
+            # compiled, from one RK4 substep Function (the NLP's SX map to rounding): 0.7 ms less per step
+            F = pm.substep_shooting(Ts, self.substeps, hold_excess=self.settings.hold_excess)
+            self._cache["rollout"] = BufferedFunction(compiled(F.mapaccum("rollout", N)))
         Z = np.empty((N + 1, ocp.nz))
         Z[0] = z0
         p_model = self._parameters(rock) if p_model is None else p_model
-        Z[1:] = np.asarray(self._cache["rollout"](z0, V[:, :2].T, np.tile(p_model[:, None], N))).T
+        Z[1:] = self._cache["rollout"](z0, V[:, :2].T, np.tile(p_model[:, None], N))[0].reshape(N, ocp.nz)
         if not np.all(np.isfinite(Z)):
             Z = np.where(np.isfinite(Z), Z, z0 if Zprev is None else Zprev)
         w = np.empty(ocp.nx)
@@ -848,14 +939,17 @@ class NMPCController(Controller):
     def _parameters(self, rock_factor: float) -> np.ndarray:
         """``pm.parameter_vector(rock_factor, disturbance=d)`` with the step's bit-torque disturbance ``d`` [N m],
         without rebuilding the parameters' table at every step (the same numbers: the nominal vector with ``b0``
-        times the rock factor and the disturbance in its slot)."""
+        times the rock factor and the disturbance in its slot; both friction factors times the step's friction
+        scale, 1 unless the estimate carries one)."""
         if self._cache.get("p_model_of") is not self.pm:
             names = self.pm.model.parameter_names
             self._cache.update(p_model_of=self.pm, p_model=self.pm.parameter_vector(1.0), i_b0=names.index("b0"),
-                               i_d=names.index(DISTURBANCE_ESTIMATE))
+                               i_d=names.index(DISTURBANCE_ESTIMATE),
+                               i_mu=[names.index(n) for n in ("friction_factor_cased", "friction_factor_open_hole")])
         p = self._cache["p_model"].copy()
         p[self._cache["i_b0"]] *= float(rock_factor)
         p[self._cache["i_d"]] = self._disturbance
+        p[self._cache["i_mu"]] *= float(self._friction_scale)
         return p
 
     def _solve(self, z0, fixed, targets, t, rock_factor: float = 1.0, record_plan: bool = True):
@@ -870,7 +964,8 @@ class NMPCController(Controller):
         if lam_g is not None:
             args.update(lam_x0=lam_x, lam_g0=lam_g)
         iterations = 1 if (s.solver == "rti" and self._warm) else (s.max_iter if s.solver == "rti" else 1)
-        c0 = time.perf_counter()
+        clock = CLOCKS[s.budget_clock]
+        c0, self._wall0 = clock(), time.perf_counter()
         if s.solver == "rti" and self._warm and self.rti_step is not None:
             return self._rti_step(args, p_model, t, D, c0, record_plan)
         total_iter = 0
@@ -878,12 +973,13 @@ class NMPCController(Controller):
             sol = self.solver(**args)
             stats = self.solver.stats()
             total_iter += int(stats.get("iter_count", 0))
-            if s.solver != "rti" or time.perf_counter() - c0 > self.budget:
+            if s.solver != "rti" or clock() - c0 > self.budget:
                 break
             args.update(x0=sol["x"], lam_x0=sol["lam_x"], lam_g0=sol["lam_g"])
             if stats.get("return_status") == "Solve_Succeeded":
                 break
-        solve_time = time.perf_counter() - c0
+        solve_time = clock() - c0
+        self._wall_time = time.perf_counter() - self._wall0
         status = str(stats.get("return_status", "unknown"))
         x = np.asarray(sol["x"]).ravel() * D
         finite = bool(np.all(np.isfinite(x)))
@@ -925,7 +1021,8 @@ class NMPCController(Controller):
         """The warm RTI step (:class:`RTIStep`): the same iterate as one ``sqpmethod`` iteration, at less cost."""
         ok, status, xs, lam_x, lam_g = self.rti_step(args["x0"], args["p"], args["lbx"], args["ubx"], args["lbg"],
                                                      args["ubg"])
-        solve_time = time.perf_counter() - c0
+        solve_time = CLOCKS[self.settings.budget_clock]() - c0
+        self._wall_time = time.perf_counter() - self._wall0
         x = xs * D
         finite = bool(np.all(np.isfinite(x)))
         ok = ok and finite
@@ -974,7 +1071,13 @@ class NMPCController(Controller):
                 "solve_time_max": float(np.max(times)) if times.size else None,
                 "iterations_median": float(np.median([r.iterations for r in self.log if r.iterations >= 0]))
                 if times.size else None,
-                "horizon_intervals": getattr(self, "N", None), "substeps": getattr(self, "substeps", None)}
+                "horizon_intervals": getattr(self, "N", None), "substeps": getattr(self, "substeps", None),
+                **self.time_budget}
+
+    @property
+    def time_budget(self) -> dict:
+        """The solve's budget: ``time_budget_s`` [s] (``None`` before ``reset``) and ``budget_clock``."""
+        return {"time_budget_s": getattr(self, "budget", None), "budget_clock": self.settings.budget_clock}
 
 
 _SOLVERS: dict = {}

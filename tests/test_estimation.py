@@ -396,6 +396,10 @@ def test_mhe_takes_the_coarse_string_design_model(params):
         MHE(ekf=EKF(), string_elements=3)
     with pytest.raises(ValueError, match="not both"):
         MHE(ekf=EKF(), ekf_options={"disturbance": True})
+    # the EKF's keywords pass through, as a strategy file's estimator_options do for the EKF
+    assert MHE(string_elements=3, disturbance=True, string_friction=True).ekf.string_friction is True
+    with pytest.raises(TypeError):
+        MHE(no_such_option=1)
 
 
 def test_estimator_diagnostics_never_lose_a_run():

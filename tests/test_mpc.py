@@ -205,10 +205,12 @@ def test_fatrop_and_sqp_agree_with_ipopt_on_one_plan(torsion):
 
 
 def test_the_rti_step_is_sqpmethods_single_iteration(torsion):
-    """The warm RTI step (controllers.mpc.RTIStep: one linearisation Function and the QP) takes the iterate
+    """The warm RTI step (controllers.mpc.RTIStep: one fused linearisation Function and the QP) takes the iterate
     ``sqpmethod`` takes with ``max_iter = 1`` -- at every warm step of a 4 s closed loop from rest (the start-up
     transient, where the plan moves most), compared on the same arguments.  Tolerance 1e-9 of the iterate's
-    largest entry: both solve the same QP with the same HPIPM options, so only rounding may differ (measured: 0)."""
+    largest entry: both solve a QP of the same sparsity with the same HPIPM options; the linearisations differ
+    only by rounding (the shooting map's Jacobian by the chain rule over RK4 substeps, not by AD through the
+    unrolled map: 3e-16 relative), which the QP may amplify by its conditioning (measured: 4e-15)."""
     controller = NMPCController(RTI, drive_flow=False)
     diffs, commands = [], []
 
@@ -233,3 +235,62 @@ def test_the_rti_step_is_sqpmethods_single_iteration(torsion):
     torsion.run(controller, 4.0, estimator=TRUTH, controller_every=10)
     assert len(diffs) >= 35 and max(diffs) <= 1e-9
     assert np.max(np.abs(commands)) <= 1e-9 * TARGET           # the speed reference sent [rad/s]
+
+
+def test_the_budget_is_measured_on_the_chosen_clock(torsion):
+    """A step that sleeps 0.15 s (beyond the 0.1 s budget) costs no CPU: on the default CPU clock it is no time-out,
+    on the wall clock every such step is one; each step records its clock and its wall time, the summary the clock."""
+    import time
+
+    counts = {}
+    for clock in ("cpu", "wall"):
+        controller = NMPCController(dataclasses.replace(RTI, budget_clock=clock), drive_flow=False)
+        reset = controller.reset
+
+        def sleepy_reset(context, controller=controller, reset=reset):
+            reset(context)
+            step = controller.ocp.rti
+
+            def call(*args):
+                time.sleep(0.15)
+                return step(*args)
+            controller.rti_step = call
+        controller.reset = sleepy_reset
+        torsion.run(controller, 1.0, estimator=TRUTH, controller_every=10)
+        warm = [r for r in controller.log[1:]]
+        assert len(warm) >= 8 and all(r.clock == clock for r in controller.log)
+        assert all(r.wall_time >= 0.15 for r in warm)
+        counts[clock] = controller.fallback_reasons.get("time-out", 0)
+        assert controller.summary()["budget_clock"] == clock and controller.summary()["time_budget_s"] == 0.1
+    assert counts["cpu"] == 0                       # the sleeping steps cost microseconds of CPU
+    assert counts["wall"] >= 8                      # every sleeping warm step is late on the wall
+    with pytest.raises(ValueError, match="budget_clock"):
+        NMPCSettings(budget_clock="gpu")
+
+
+def test_without_a_compiler_the_rti_step_is_the_same(torsion, monkeypatch):
+    """Without a C compiler RTIStep linearises with sqpmethod's own Jacobian (the mapped kernel would run in the
+    virtual machine, slower): the same iterate at the warm steps of a 2 s closed loop (1e-9 of its largest entry,
+    as the comparison with sqpmethod)."""
+    import controllers.mpc as mpc
+
+    controller = NMPCController(RTI, drive_flow=False)
+    captured = []
+    reset = controller.reset
+
+    def spy_reset(context):
+        reset(context)
+        step = controller.ocp.rti
+
+        def call(*args):
+            captured.append([np.array(a, copy=True) for a in args])
+            return step(*args)
+        controller.rti_step = call
+    controller.reset = spy_reset
+    torsion.run(controller, 2.0, estimator=TRUTH, controller_every=10)
+    monkeypatch.setattr(mpc, "compiler_available", lambda: False)
+    plain = mpc.RTIStep(controller.ocp, controller.solver, "hpipm", controller.ocp.qp_opts)
+    assert len(captured) >= 15
+    for args in captured:
+        ref, out = controller.ocp.rti(*args)[2], plain(*args)[2]
+        assert np.max(np.abs(out - ref)) <= 1e-9 * max(1.0, np.max(np.abs(ref)))

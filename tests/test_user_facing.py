@@ -270,3 +270,6 @@ def test_the_coarse_string_strategy_file_reaches_the_nmpc_and_the_ekf():
     assert mhe.estimator == "mhe" and mhe.estimator_options == {"string_elements": 3} == mhe.options
     from studies.closed_loop_study import make_estimator
     assert make_estimator(mhe.estimator, mhe.estimator_options).ekf.string_elements == 3
+    fr = strategies["nmpc-speed-n3-friction"]
+    assert fr.options["string_friction"] is True and fr.estimator_options["string_friction"] is True
+    assert strategies["nmpc-speed-n3-friction-scale"].estimator_options["friction_scale"] is True
