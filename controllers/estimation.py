@@ -305,7 +305,7 @@ class EKF(Estimator):
 
     State ``(top_drive_speed [rad/s], twist [rad], bit_speed [rad/s], rock_factor [-])`` for N = 1
     (the model's states then ``rock_factor`` for N > 1), then ``bit_torque_disturbance [N m]`` when it
-    carries the disturbance (``disturbance``; by default on a field design basis), or ``friction_scale [-]`` in its
+    carries the disturbance (``disturbance``; by default), or ``friction_scale [-]`` in its
     place (``friction_scale``).  Input: the measured applied motor torque
     ``measurement.motor_torque`` [N m] (held over the last sample).  Measurements every drive
     sample: ``top_drive_speed`` [rad/s] and ``surface_torque`` [N m]; now and then a downhole
@@ -354,12 +354,17 @@ class EKF(Estimator):
         (measured on ``field-vertical-5km``: rock 12.9 against a +55 kN m disturbance; docs/estimation.md).
     disturbance : bool, optional
         Carry ``bit_torque_disturbance`` [N m], a random-walk torque on the bit (the builder's
-        ``disturbance_input``, positive in the drilling direction).  Default (``None``): when the design
-        basis is a string in its well (``DesignBasis.field``): the along-string friction and steady mud drag
-        of a field string act on the pipe as a torque the pendulum lacks, and on its single inertia a torque
-        on the pipe and one on the bit are the same.  It then absorbs the rock factor's share too (a b0 or
-        WOB change is a bit-torque change), so the prediction holds the bit torque at the operating speed but
-        not its slope.  Lumped plants keep the rock factor alone.
+        ``disturbance_input``, positive in the drilling direction), with the rock factor held at 1.
+        Default (``None``): on, on every design basis, unless the filter carries ``friction_scale``.  The
+        design model always lacks something that acts as a torque: on a field string the along-string
+        friction and steady mud drag (on the pendulum's single inertia a torque on the pipe and one on the
+        bit are the same); on any plant a damping or a law's shape unlike the designer's.  A rock factor
+        walks to its clip to explain such errors (measured over ten draws of startup-severe: 2 of 10 with
+        the rock factor end in stick-slip with 96-98 % fallbacks and an 11 rad/s bit-speed error, none
+        with the disturbance; docs/robustness.md), and it is exactly the parameter the benchmark's
+        unannounced events move (issue 18).  The disturbance absorbs a b0 or WOB change too (a bit-torque
+        change), so the prediction holds the bit torque at the operating speed but not its slope.
+        ``disturbance=False`` is the rock-factor filter (``rock_walk`` 2e-4).
     disturbance_change, disturbance_time : float
         The disturbance's prior std is ``disturbance_change T0`` and its random-walk intensity
         ``(disturbance_change T0)^2 / disturbance_time`` [N^2 m^2 / s], ``T0`` the design model's steady bit
@@ -671,14 +676,11 @@ class EKF(Estimator):
         return x
 
     def carries_disturbance(self, context: ControlContext) -> bool:
-        """Whether the filter carries ``bit_torque_disturbance``: as set, else (``disturbance=None``) when the design
-        basis is a string in its well (``context.design.field``: a field plant), whose along-string friction and
-        steady mud drag the design model lacks, unless the filter carries the friction scale instead (the two are one
-        direction at an operating point).  A lumped plant (the seed-001 pendulum, the N-element string) has none: the
-        rock factor alone."""
+        """Whether the filter carries ``bit_torque_disturbance``: as set, else (``disturbance=None``) on every design
+        basis, unless it carries the friction scale instead (the two are one direction at an operating point)."""
         if self.disturbance_option is not None:
             return self.disturbance_option
-        return bool(getattr(context.design, "field", False)) and not getattr(self, "friction_scale", False)
+        return not getattr(self, "friction_scale", False)
 
     @staticmethod
     def design_torque(params, bit_rock: str = "tucker-wang") -> float:

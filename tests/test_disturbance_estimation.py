@@ -180,19 +180,21 @@ def test_ekf_disturbance_stays_near_zero_without_one(params):
     assert np.max(np.abs(d)) < 150.0
 
 
-def test_the_disturbance_is_on_by_default_for_a_field_string_only(params):
-    """A lumped plant keeps the rock factor alone (the seed-001 figures unchanged); a field string's plant, whose
-    along-string friction and mud drag the fitted pendulum lacks, gets the disturbance and the rock factor held."""
-    ekf = EKF()
-    ekf.reset(_context(params))
-    assert DISTURBANCE not in ekf.names and ekf.rock_walk == 2e-4
+def test_the_disturbance_is_on_by_default_on_every_basis(params):
+    """Every design basis lacks something that acts as a torque (a field string's friction; any plant's damping or
+    law shape unlike the designer's): by default the filter carries the disturbance with the rock factor held, on a
+    lumped basis as on a field one; ``disturbance=False`` is the rock-factor filter."""
     field = dataclasses.replace(_context(params), design=nominal_basis(params, field_string_preset("field-vertical-5km")))
     assert field.design.field and not nominal_basis(params).field
-    ekf.reset(field)
-    assert ekf.names[-2:] == (ROCK_FACTOR, DISTURBANCE) and ekf.rock_walk == 0.0
+    for context in (_context(params), field):
+        ekf = EKF()
+        ekf.reset(context)
+        assert ekf.names[-2:] == (ROCK_FACTOR, DISTURBANCE) and ekf.rock_walk == 0.0
     # the walk: 30 % of the design's bit torque (5.9 kN m at 220 kN, 12.57 rad/s) over 600 s
     assert ekf.Q[-1, -1] == pytest.approx((0.3 * 5907.25) ** 2 / 600.0 * TS, rel=1e-4)
-    assert EKF(disturbance=False).carries_disturbance(field) is False
+    rock = EKF(disturbance=False)
+    rock.reset(field)
+    assert DISTURBANCE not in rock.names and rock.rock_walk == 2e-4 and rock.carries_disturbance(field) is False
 
 
 def test_the_nmpc_holds_the_estimated_disturbance_over_its_horizon(params):

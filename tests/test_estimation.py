@@ -19,7 +19,7 @@ import pytest
 from scipy.stats import chi2
 
 from controllers.baselines import stiff_pi_controller
-from controllers.estimation import (EKF, MHE, ROCK_FACTOR, _ekf_function, estimate_errors, estimator_model,
+from controllers.estimation import (DISTURBANCE, EKF, MHE, ROCK_FACTOR, _ekf_function, estimate_errors, estimator_model,
                                     rock_factor_truth)
 from toolbox.closed_loop import ClosedLoop, ParameterEvent
 from toolbox.model import ModelConfig
@@ -46,7 +46,7 @@ def plant(params):
 
 @pytest.fixture(scope="module")
 def ekf_run(plant, params):
-    est = EKF(record=True)
+    est = EKF(record=True, disturbance=False)
     result = plant.run(stiff_pi_controller(params), 100.0, estimator=est, seed=2)
     return result, est
 
@@ -140,6 +140,20 @@ def test_ekf_bit_speed_error_after_20_s_is_within_5_percent_of_the_mean(ekf_run)
     assert est.counters["inconsistent_samples"] == 0 and bool(np.all(result.estimate_consistent))
 
 
+def test_the_default_ekf_carries_the_disturbance_and_keeps_the_bit_speed(plant, params):
+    """The default filter (the bit-torque disturbance, the rock factor held) on the same stick-slip run: the bit
+    speed within 5 % of the mean after 20 s like the rock-factor filter (measured 0.70 %, the rock-factor
+    filter 0.79 %), and the disturbance near its truth, 0 N m: within 2 % of the 5.9 kN m design bit torque
+    (measured 29 N m rms, 0.5 %; the margin is for other noise seeds)."""
+    est = EKF(record=True)
+    result = plant.run(stiff_pi_controller(params), 100.0, estimator=est, seed=2)
+    assert result.estimate_names[-2:] == (ROCK_FACTOR, DISTURBANCE)
+    e = estimate_errors(result, after=20.0, covariances=est)
+    assert e.relative_bit_speed_rms <= 0.05, e.relative_bit_speed_rms
+    assert e.rms(DISTURBANCE) < 0.02 * est.torque_scale, e.rms(DISTURBANCE)
+    assert e.rms(ROCK_FACTOR) < 1e-3                              # held at 1
+
+
 def test_ekf_nees_is_inside_the_upper_chi_square_bound(ekf_run):
     """NEES over (top_drive_speed, twist, bit_speed, rock_factor), 4 degrees of freedom, 95 % band
     [0.484, 11.14], samples after 20 s.
@@ -165,7 +179,7 @@ def test_ekf_tracks_a_30_percent_step_in_b0_within_20_s(plant, params):
     """A formation change: b0 steps by +30 % at 30 s (not announced).  The rock factor must be back
     within 5 % of the truth (1.3) within 20 s and stay there (measured: 1.7 s here, at most 4.8 s
     over 4 step times x 5 seeds)."""
-    est = EKF()
+    est = EKF(disturbance=False)
     t_step = 30.0
     result = plant.run(stiff_pi_controller(params), 55.0, estimator=est, seed=5,
                        events=[ParameterEvent(t=t_step, changes={"b0": 1.3 * B0})])
@@ -186,7 +200,7 @@ def test_ekf_on_an_n10_string_stays_bounded(params):
     (five seeds); asserted < 6 %.
     The covariance is then optimistic (NEES above the band ~23 % of the time): reported, not asserted."""
     plant10 = ClosedLoop(ModelConfig(coupling="none", top_drive="torque", string_elements=10), params, rig=STEPPED)
-    est = EKF(record=True)
+    est = EKF(record=True, disturbance=False)
     result = plant10.run(stiff_pi_controller(params), 100.0, estimator=est, seed=2)
     e = estimate_errors(result, after=20.0, covariances=est)
     assert e.relative_bit_speed_rms < 0.06
@@ -304,7 +318,7 @@ def test_mhe_bit_speed_error_after_20_s_is_within_3_percent(plant, params):
     """Acceptance: MHE (2 s horizon, 40 x 0.05 s, SQP + qrqp) bit-speed RMS error after 20 s <= 3 % of
     the mean (measured 0.74 %); fewer than 2 % of its solves fall back to the EKF (measured 10 of
     1161)."""
-    mhe = MHE(ekf=EKF(record=True), record=True)
+    mhe = MHE(ekf=EKF(record=True, disturbance=False), record=True)
     result = plant.run(stiff_pi_controller(params), 60.0, estimator=mhe, seed=2)
     assert result.estimator == "mhe" and mhe.horizon == pytest.approx(2.0)
     e = estimate_errors(result, after=20.0, covariances=mhe)
