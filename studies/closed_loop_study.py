@@ -328,8 +328,9 @@ def run_case(case: ClosedLoopCase, loop: ClosedLoop | None = None, progress: boo
     summary["estimator"] = case.estimator
     summary["moved_inputs"] = moved_inputs(result, controller, params, summary.get("window_start"))
     summary["estimator_diagnostics"] = estimator_diagnostics(estimator)
-    budget = getattr(controller, "time_budget", None)
-    if isinstance(budget, dict):          # an NMPC's solve budget and the clock it is measured on
+    # an NMPC's solve budget and the clock it is measured on (through the speed advisor that wraps it)
+    budget = getattr(getattr(controller, "inner", controller), "time_budget", None)
+    if isinstance(budget, dict):
         summary.update(budget)
     summary["design_model"], summary["plant_model"] = model_report(
         declared_models(controller, estimator), (case.config(), params), loop.model)

@@ -28,3 +28,11 @@ def test_strategy_on_the_two_way_plant_is_judged_laterally(controller):
     assert s["free"] is free and s["verdict"] == failing
     # 3 s from rest the bit has not reached the target: the speed criterion must fail
     assert "bit speed off set point" in s["verdict"] or "stick-slip" in s["verdict"]
+
+
+def test_an_nmpc_run_reports_its_budget_and_clock_through_the_speed_advisor():
+    """The NMPC runs inside the speed advisor (the telemetry watch); its summary still says what budget its solves
+    had and on which clock (the CPU clock by default: a time-out does not depend on the machine's load)."""
+    outcome = run_case(strategy_case("nmpc-speed", seed001(), duration=0.5))
+    s = outcome.summary
+    assert s["time_budget_s"] == pytest.approx(0.1) and s["budget_clock"] == "cpu"
