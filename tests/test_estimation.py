@@ -395,7 +395,8 @@ def test_mhe_takes_the_coarse_string_design_model(params):
     assert mhe.string_elements == mhe.ekf.string_elements == 3
     plant3 = ClosedLoop(ModelConfig(coupling="none", top_drive="torque", string_elements=3), params, rig=STEPPED)
     result = plant3.run(stiff_pi_controller(params), 1.0, estimator=mhe, seed=2)
-    assert mhe.names[:3] == ("top_drive_speed", "twist_1", "pipe_speed_1") and mhe.names[-1] == ROCK_FACTOR
+    assert mhe.names[:3] == ("top_drive_speed", "twist_1", "pipe_speed_1")
+    assert mhe.names[-2:] == (ROCK_FACTOR, DISTURBANCE)                # the default: the disturbance, rock held
     assert mhe.counters["solves"] == 13 and mhe.counters["failed"] == 0 and np.all(np.isfinite(result.estimates))
     # Each solve's bit speed is within 3 sigma of the truth (sigma ~0.017 rad/s; measured at most 3.2e-4 rad/s off:
     # the design model is the plant's structure from the handbook string, 4 % off in stiffness).
