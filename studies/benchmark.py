@@ -110,6 +110,7 @@ def benchmark_case(payload: tuple) -> dict:
             "trace": {k: np.asarray(v, float).round(6) for k, v in trace.items()},
             "model": outcome.model_name, "controller_name": outcome.controller_name, "limits": r.meta.get("limits"),
             "design_model": outcome.summary.get("design_model"), "plant_model": outcome.summary.get("plant_model"),
+            "estimator_diagnostics": outcome.summary.get("estimator_diagnostics"),
             # an NMPC's solve budget and the clock it was measured on (None for a strategy without one)
             "time_budget": {k: outcome.summary[k] for k in ("time_budget_s", "budget_clock") if k in outcome.summary}
             or None,

@@ -327,8 +327,10 @@ def run_case(case: ClosedLoopCase, loop: ClosedLoop | None = None, progress: boo
     summary["controller"] = case.controller
     summary["estimator"] = case.estimator
     summary["moved_inputs"] = moved_inputs(result, controller, params, summary.get("window_start"))
-    budget = getattr(controller, "time_budget", None)
-    if isinstance(budget, dict):          # an NMPC's solve budget and the clock it is measured on
+    summary["estimator_diagnostics"] = estimator_diagnostics(estimator)
+    # an NMPC's solve budget and the clock it is measured on (through the speed advisor that wraps it)
+    budget = getattr(getattr(controller, "inner", controller), "time_budget", None)
+    if isinstance(budget, dict):
         summary.update(budget)
     summary["design_model"], summary["plant_model"] = model_report(
         declared_models(controller, estimator), (case.config(), params), loop.model)
@@ -336,6 +338,19 @@ def run_case(case: ClosedLoopCase, loop: ClosedLoop | None = None, progress: boo
     ordered.update({k: v for k, v in summary.items() if k not in ordered})
     return CaseOutcome(case, result, ordered, display_name(controller, case.controller), loop.model.name,
                        setpoint)
+
+
+def estimator_diagnostics(estimator) -> dict | None:
+    """The estimator's own account of the run (``summary()``: the MHE's failed solves by reason and its solve times,
+    the EKF's gate), ``None`` for one without it; a user's summary that raises or is no dict is reported, not lost."""
+    summary = getattr(estimator, "summary", None)
+    if not callable(summary):
+        return None
+    try:
+        out = summary()
+    except Exception as err:  # the run's result is never lost to its diagnostics
+        return {"error": f"{type(err).__name__}: {err}"}
+    return out if isinstance(out, dict) else {"summary": str(out)}
 
 
 def declared_models(controller, estimator, basis=None, bit_rock: str = "tucker-wang") -> dict:
@@ -573,7 +588,7 @@ def format_summary(summary: dict) -> str:
     lines = []
     for key, value in summary.items():
         if key in ("stick_threshold", "creep_threshold", "contact_force_threshold", "moved_inputs", "design_model",
-                   "plant_model"):
+                   "plant_model", "estimator_diagnostics"):
             continue
         unit = _UNITS.get(key, "")
         if value is None:

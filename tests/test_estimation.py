@@ -12,6 +12,7 @@ noise.  Figures quoted in comments were measured with these seeds
 from __future__ import annotations
 
 import dataclasses
+import json
 
 import casadi as ca
 import numpy as np
@@ -19,7 +20,7 @@ import pytest
 from scipy.stats import chi2
 
 from controllers.baselines import stiff_pi_controller
-from controllers.estimation import (EKF, MHE, ROCK_FACTOR, _ekf_function, estimate_errors, estimator_model,
+from controllers.estimation import (DISTURBANCE, EKF, MHE, ROCK_FACTOR, _ekf_function, estimate_errors, estimator_model,
                                     rock_factor_truth)
 from toolbox.closed_loop import ClosedLoop, ParameterEvent
 from toolbox.model import ModelConfig
@@ -46,7 +47,7 @@ def plant(params):
 
 @pytest.fixture(scope="module")
 def ekf_run(plant, params):
-    est = EKF(record=True)
+    est = EKF(record=True, disturbance=False)
     result = plant.run(stiff_pi_controller(params), 100.0, estimator=est, seed=2)
     return result, est
 
@@ -140,6 +141,20 @@ def test_ekf_bit_speed_error_after_20_s_is_within_5_percent_of_the_mean(ekf_run)
     assert est.counters["inconsistent_samples"] == 0 and bool(np.all(result.estimate_consistent))
 
 
+def test_the_default_ekf_carries_the_disturbance_and_keeps_the_bit_speed(plant, params):
+    """The default filter (the bit-torque disturbance, the rock factor held) on the same stick-slip run: the bit
+    speed within 5 % of the mean after 20 s like the rock-factor filter (measured 0.70 %, the rock-factor
+    filter 0.79 %), and the disturbance near its truth, 0 N m: within 2 % of the 5.9 kN m design bit torque
+    (measured 29 N m rms, 0.5 %; the margin is for other noise seeds)."""
+    est = EKF(record=True)
+    result = plant.run(stiff_pi_controller(params), 100.0, estimator=est, seed=2)
+    assert result.estimate_names[-2:] == (ROCK_FACTOR, DISTURBANCE)
+    e = estimate_errors(result, after=20.0, covariances=est)
+    assert e.relative_bit_speed_rms <= 0.05, e.relative_bit_speed_rms
+    assert e.rms(DISTURBANCE) < 0.02 * est.torque_scale, e.rms(DISTURBANCE)
+    assert e.rms(ROCK_FACTOR) < 1e-3                              # held at 1
+
+
 def test_ekf_nees_is_inside_the_upper_chi_square_bound(ekf_run):
     """NEES over (top_drive_speed, twist, bit_speed, rock_factor), 4 degrees of freedom, 95 % band
     [0.484, 11.14], samples after 20 s.
@@ -165,7 +180,7 @@ def test_ekf_tracks_a_30_percent_step_in_b0_within_20_s(plant, params):
     """A formation change: b0 steps by +30 % at 30 s (not announced).  The rock factor must be back
     within 5 % of the truth (1.3) within 20 s and stay there (measured: 1.7 s here, at most 4.8 s
     over 4 step times x 5 seeds)."""
-    est = EKF()
+    est = EKF(disturbance=False)
     t_step = 30.0
     result = plant.run(stiff_pi_controller(params), 55.0, estimator=est, seed=5,
                        events=[ParameterEvent(t=t_step, changes={"b0": 1.3 * B0})])
@@ -186,7 +201,7 @@ def test_ekf_on_an_n10_string_stays_bounded(params):
     (five seeds); asserted < 6 %.
     The covariance is then optimistic (NEES above the band ~23 % of the time): reported, not asserted."""
     plant10 = ClosedLoop(ModelConfig(coupling="none", top_drive="torque", string_elements=10), params, rig=STEPPED)
-    est = EKF(record=True)
+    est = EKF(record=True, disturbance=False)
     result = plant10.run(stiff_pi_controller(params), 100.0, estimator=est, seed=2)
     e = estimate_errors(result, after=20.0, covariances=est)
     assert e.relative_bit_speed_rms < 0.06
@@ -304,7 +319,7 @@ def test_mhe_bit_speed_error_after_20_s_is_within_3_percent(plant, params):
     """Acceptance: MHE (2 s horizon, 40 x 0.05 s, SQP + qrqp) bit-speed RMS error after 20 s <= 3 % of
     the mean (measured 0.74 %); fewer than 2 % of its solves fall back to the EKF (measured 10 of
     1161)."""
-    mhe = MHE(ekf=EKF(record=True), record=True)
+    mhe = MHE(ekf=EKF(record=True, disturbance=False), record=True)
     result = plant.run(stiff_pi_controller(params), 60.0, estimator=mhe, seed=2)
     assert result.estimator == "mhe" and mhe.horizon == pytest.approx(2.0)
     e = estimate_errors(result, after=20.0, covariances=mhe)
@@ -316,3 +331,106 @@ def test_mhe_bit_speed_error_after_20_s_is_within_3_percent(plant, params):
     # median difference 4.8e-3 rad/s over the samples after 20 s).
     ekf_bit = np.asarray(mhe.ekf.history["mean"])[:, 2]
     assert np.median(np.abs(result["estimate.bit_speed"] - ekf_bit)[result.time > 20.0]) > 1e-3
+
+
+class _FlooredWeightMHE(MHE):
+    """The MHE as it was before the fix: a state without process noise (the held rock factor, q = 0) weighted by
+    ``1/sqrt(max(q, 1e-300))`` = 1e150 in the cost instead of having its noise held at 0."""
+
+    def reset(self, context):
+        super().reset(context)
+        held = self._q_isq == 0.0
+        self._q_isq[held] = 1e150
+        n, block = self.ekf.n, 2 * self.ekf.n + 2 * self.mhe_every
+        w = (np.arange(self.intervals)[:, None] * block + n + np.flatnonzero(held)[None, :]).ravel()
+        self.lbx[w], self.ubx[w] = -np.inf, np.inf
+
+
+def test_mhe_with_a_held_rock_factor_solves_where_a_floored_weight_gave_nan(plant, params):
+    """The field basis' estimator: the disturbance carried, the rock factor held (walk 0).  Weighting its noise by
+    1/sqrt(1e-300) put 1e300 on the Gauss-Newton Hessian: every solve's iterate was NaN (CasADi's ``nlp_fg`` NaN
+    warnings) and fell back to the EKF, so the "MHE" of the field runs was its EKF.  Reproduced here (4 s from rest,
+    40 solves): the old weighting fails every solve, as a counted non-finite result, with the EKF's finite estimate
+    returned; the held noise fails none.  Exact counts: the runs are deterministic."""
+    runs = {}
+    for cls in (_FlooredWeightMHE, MHE):
+        mhe = cls(ekf=EKF(disturbance=True, record=True), record=True)
+        result = plant.run(stiff_pi_controller(params), 4.0, estimator=mhe, seed=2)
+        assert np.all(np.isfinite(result.estimates))
+        runs[cls] = (mhe, result)
+    old, _ = runs[_FlooredWeightMHE]
+    assert old.counters["solves"] == 41 and old.counters["failed"] == 41 == old.counters["failed_non_finite"]
+    assert "non_finite" in old.last_failure and old.summary()["counters"]["failed"] == 41
+    # On a failed solve the estimate is the internal EKF's, bit for bit (the solves are at k = 200, 205, ...).
+    solved = np.arange(200, 401, 5)
+    np.testing.assert_array_equal(np.asarray(old.history["mean"])[solved], np.asarray(old.ekf.history["mean"])[solved])
+    new, result = runs[MHE]
+    assert new.counters["solves"] == 41 and new.counters["failed"] == 0
+    rock = new.names.index(ROCK_FACTOR)
+    assert np.all(np.asarray(new.history["mean"])[:, rock] == pytest.approx(1.0, abs=1e-3))   # held (prior std 1e-4)
+    # and the MHE is not its EKF: it moves the bit speed (measured median 7e-3 rad/s over the solves)
+    mhe_bit = np.asarray(new.history["mean"])[solved, 2]
+    assert np.median(np.abs(mhe_bit - np.asarray(new.ekf.history["mean"])[solved, 2])) > 1e-4
+
+
+def test_mhe_does_not_hand_the_nlp_a_non_finite_prior(plant, params):
+    """A NaN in the arrival prior is reported (``failed_non_finite_data``) before the solver is called, and the
+    estimate is the EKF's."""
+    mhe = MHE()
+    plant.run(stiff_pi_controller(params), 2.05, estimator=mhe, seed=2)      # the horizon is full from k = 200
+    assert mhe.counters["solves"] == 2 and mhe.counters["failed"] == 0
+    ekf = mhe.ekf
+    k = ekf.sample_index
+    ekf._bx[(k - 200) % ekf._cap, 2] = np.nan                                 # the horizon's arrival mean
+    assert mhe._solve(k) == "non_finite_data"
+    assert mhe.counters["solves"] == 2 and "non-finite" in mhe.last_status
+
+
+def test_mhe_takes_the_coarse_string_design_model(params):
+    """``MHE(string_elements=3)`` runs the EKF's 3-element model end to end (states, solves) on a 3-element string
+    plant; the options that contradict a given EKF raise.  A 0.4 s horizon (8 intervals) keeps the test short: the
+    default 40-interval NLP of the 8-state model takes ~5 s to build."""
+    from studies.closed_loop_study import make_estimator
+    mhe = make_estimator("mhe", {"string_elements": 3, "intervals": 8, "record": True})
+    assert mhe.string_elements == mhe.ekf.string_elements == 3
+    plant3 = ClosedLoop(ModelConfig(coupling="none", top_drive="torque", string_elements=3), params, rig=STEPPED)
+    result = plant3.run(stiff_pi_controller(params), 1.0, estimator=mhe, seed=2)
+    assert mhe.names[:3] == ("top_drive_speed", "twist_1", "pipe_speed_1")
+    assert mhe.names[-2:] == (ROCK_FACTOR, DISTURBANCE)                # the default: the disturbance, rock held
+    assert mhe.counters["solves"] == 13 and mhe.counters["failed"] == 0 and np.all(np.isfinite(result.estimates))
+    # Each solve's bit speed is within 3 sigma of the truth (sigma ~0.017 rad/s; measured at most 3.2e-4 rad/s off:
+    # the design model is the plant's structure from the handbook string, 4 % off in stiffness).
+    solved = np.arange(40, 101, 5)
+    b = mhe.names.index("bit_speed")
+    off = np.abs(np.asarray(mhe.history["mean"])[solved, b] - result["bit_speed"][solved])
+    assert np.all(off < 3.0 * result.estimate_std[solved, b])
+    summary = json.loads(json.dumps(mhe.summary(), allow_nan=False))      # the run's estimator_diagnostics
+    assert summary["string_elements"] == 3 and summary["counters"]["solves"] == 13
+    assert 0 < summary["solve_cpu_time_median_s"] <= summary["solve_cpu_time_max_s"]
+    with pytest.raises(ValueError, match="contradicts"):
+        MHE(ekf=EKF(), string_elements=3)
+    with pytest.raises(ValueError, match="not both"):
+        MHE(ekf=EKF(), ekf_options={"disturbance": True})
+    # the EKF's keywords pass through, as a strategy file's estimator_options do for the EKF
+    assert MHE(string_elements=3, disturbance=True, string_friction=True).ekf.string_friction is True
+    with pytest.raises(TypeError):
+        MHE(no_such_option=1)
+
+
+def test_estimator_diagnostics_never_lose_a_run():
+    """A run's ``estimator_diagnostics``: the estimator's ``summary()``, ``None`` without one, and a user's summary
+    that raises or is no dict reported as such."""
+    from studies.closed_loop_study import estimator_diagnostics
+
+    class Raises:
+        def summary(self):
+            raise RuntimeError("boom")
+
+    class Text:
+        def summary(self):
+            return "fine"
+
+    assert estimator_diagnostics(None) is None and estimator_diagnostics(object()) is None
+    assert estimator_diagnostics(Raises()) == {"error": "RuntimeError: boom"}
+    assert estimator_diagnostics(Text()) == {"summary": "fine"}
+    assert estimator_diagnostics(MHE(string_elements=2))["string_elements"] == 2
