@@ -130,7 +130,8 @@ def run_sweep(cases: Sequence[SweepCase], fn: Callable[[Any], dict], out_dir: st
     scheduler : str, optional
         Address of a Dask distributed scheduler: the cases run on that cluster instead.
     resume : bool
-        Skip cases whose result file exists and reads back (default); ``False`` runs them all again.
+        Skip cases whose result file exists, reads back and did not fail (default: a case that raised runs
+        again); ``False`` runs them all again.
     """
     keys = [c.key for c in cases]
     if len(set(keys)) != len(keys):
@@ -143,7 +144,9 @@ def run_sweep(cases: Sequence[SweepCase], fn: Callable[[Any], dict], out_dir: st
     todo: list[SweepCase] = []
     for c in cases:
         done = _read(case_dir / f"{c.key}.json") if resume else None
-        if done is not None:
+        # A case that raised is run again: a crash (a worker killed, code changed underneath) is not a result,
+        # and a report built on the cached failure would silently count it as an outcome.
+        if done is not None and done.get("status") != "failed":
             results[c.key] = done
         else:
             todo.append(c)

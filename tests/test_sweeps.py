@@ -112,7 +112,8 @@ def test_sweep_runs_in_parallel_records_failures_and_resumes(tmp_path):
     (tmp_path / "cases" / "c5.json").unlink()
     (tmp_path / "cases" / "c2.json").write_text('{"status": "compl')   # a damaged file is run again
     rep = run_sweep(cases, _square, tmp_path, workers=2, progress=False)
-    assert rep.ran == 2 and rep.skipped == 4
+    # c5 (deleted), c2 (damaged) and c3 (it raised: a crash is not a result) run again
+    assert rep.ran == 3 and rep.skipped == 3 and rep.failed == 1
     assert load_results(tmp_path)["c5"]["value"] == 25
     with pytest.raises(ValueError, match="unique"):
         run_sweep([SweepCase("a", {}, 1), SweepCase("a", {}, 2)], _square, tmp_path, progress=False)
