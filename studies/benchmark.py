@@ -205,7 +205,11 @@ def _report(scenarios, strategies, results, sweep) -> dict:
         def ssi(g, row=kpis[s.name]):
             return (row[g.name] or {}).get("ssi")
 
-        best_ctrl = min((g for g in ctrl if ssi(g) is not None), key=ssi, default=None)
+        # The best is the free one with the lowest SSI: a quiet torsion with the BHA rolling on the wall is not
+        # best.  Only when none is free, the lowest SSI (``best_controller_free`` says which).
+        ranked = [g for g in ctrl if ssi(g) is not None]
+        free_ctrl = [g for g in ranked if verdicts[s.name][g.name][0]]
+        best_ctrl = min(free_ctrl or ranked, key=ssi, default=None)
         headline.append({
             "scenario": s.name,
             "open_loop_ssi": next((ssi(g) for g in strategies if g.name == "open-loop"), None),
@@ -214,6 +218,7 @@ def _report(scenarios, strategies, results, sweep) -> dict:
             "controller_assisted": {g.name: ssi(g) for g in ctrl},
             "best_controller": None if best_ctrl is None else best_ctrl.name,
             "best_controller_ssi": None if best_ctrl is None else ssi(best_ctrl),
+            "best_controller_free": None if best_ctrl is None else verdicts[s.name][best_ctrl.name][0],
             "oscillator_only_free": {g.name: verdicts[s.name][g.name][0] for g in osc},
             "controller_free": {g.name: verdicts[s.name][g.name][0] for g in ctrl},
         })
@@ -342,7 +347,8 @@ def _markdown(report: dict) -> str:
         osc = ", ".join(f"{n} SSI {_fmt(v)}" for n, v in h["oscillator_only"].items()) or "none run"
         ctrl = ", ".join(f"{n} SSI {_fmt(v)}" for n, v in h["controller_assisted"].items()) or "none run"
         lines.append(f"- **{h['scenario']}**: open loop SSI {_fmt(h['open_loop_ssi'])}; oscillator only: {osc}; "
-                     f"controller-assisted: {ctrl}. Best: {h['best_controller']} (SSI {_fmt(h['best_controller_ssi'])}). "
+                     f"controller-assisted: {ctrl}. Best: {h['best_controller']} (SSI {_fmt(h['best_controller_ssi'])}"
+                     + ("" if h.get("best_controller_free") else ", the lowest SSI; none is free") + "). "
                      "Free by the verdict (no stick-slip, no backward whirl or contact, the bit at its set point): "
                      + (", ".join(n for n, ok in {"open-loop": h.get("open_loop_free"), **h["oscillator_only_free"],
                                                   **h["controller_free"]}.items() if ok)

@@ -65,3 +65,31 @@ def test_a_low_ssi_that_whirls_backward_is_named_not_free_with_its_criterion():
     ssi = {"open-loop": 1.04, "softspeed": 0.0002, "nmpc": 0.003}
     text = _opening(_report(ssi, {"open-loop": False, "softspeed": False, "nmpc": True}))
     assert ": nmpc; open-loop (SSI 1.04: stick-slip) and softspeed (SSI 0.0002: backward whirl) are not." in text
+
+
+def test_the_headline_best_controller_is_the_free_one_not_a_quiet_torsion_on_the_wall():
+    """startup-severe as measured: softspeed-pendulum has the lowest SSI (0.000219) but rolls on the wall; the best
+    is the free controller with the lowest SSI (nmpc, 0.00282).  With none free, the lowest SSI, said so."""
+    from types import SimpleNamespace
+
+    from studies.benchmark import _report
+    from studies.scenarios import Strategy, scenario_library
+
+    scenario = scenario_library()["startup-severe"]
+    strategies = [Strategy("open-loop", "stiff-pi"), Strategy("softspeed-pendulum", "softspeed-pendulum"),
+                  Strategy("nmpc", "nmpc", "ekf")]
+
+    def result(ssi, free, failing=()):
+        return {"status": "completed", "kpis": {"ssi": ssi, "free": free, "verdict": list(failing)},
+                "verdict_reasons": [f"{f}" for f in failing]}
+
+    sweep = SimpleNamespace(ran=3, skipped=0, failed=0, wall_time_s=1.0)
+    results = {("startup-severe", "open-loop"): result(1.13, False, ["stick-slip"]),
+               ("startup-severe", "softspeed-pendulum"): result(0.000219, False, ["backward whirl"]),
+               ("startup-severe", "nmpc"): result(0.00282, True)}
+    h = _report([scenario], strategies, results, sweep)["headline"][0]
+    assert (h["best_controller"], h["best_controller_ssi"], h["best_controller_free"]) == ("nmpc", 0.00282, True)
+    assert h["open_loop_free"] is False
+    results[("startup-severe", "nmpc")] = result(1.5, False, ["stick-slip"])
+    h = _report([scenario], strategies, results, sweep)["headline"][0]
+    assert (h["best_controller"], h["best_controller_free"]) == ("softspeed-pendulum", False)
