@@ -91,7 +91,8 @@ def envelope_case(payload: tuple) -> dict:
 
 #: What each grid point keeps (closed_loop_metrics' keys).
 POINT_KEYS = ("ssi", "stick_fraction_creep", "mean_bit_speed", "bit_speed_error", "peak_motor_torque_run",
-              "motor_torque_limited_samples", "fallback_steps", "motor_torque_rate_limited_samples",
+              "motor_torque_limited_samples", "fallback_steps", "startup_end_s", "wall_contact_time_run_s",
+              "motor_torque_rate_limited_samples",
               "peak_surface_torque_run", "time_to_quench_s", "contact_fraction", "whirl_frequency_hz",
               "backward_whirl", "max_radial_displacement", "impacts_per_minute", "speed_setpoint_rpm", "free",
               "verdict", "verdict_reasons")

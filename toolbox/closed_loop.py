@@ -61,7 +61,8 @@ MEASUREMENT_NAMES = ("top_drive_speed", "surface_torque", "motor_torque", "flow"
 MEASUREMENT_UNITS = ("rad/s", "N m", "N m", "m^3/s", "Pa")
 
 #: Controller status per sample: code -> meaning (the log stores the code).
-STATUS_CODES = {-1: "not run", 0: "ok", 1: "fallback", 2: "error"}
+STATUS_CODES = {-1: "not run", 0: "ok", 1: "fallback", 2: "error", 3: "startup"}
+_COMMAND_CODES = {"fallback": 1, "error": 2, "startup": 3}
 
 #: Actuator limit flags, in the order of :attr:`ClosedLoopResult.limits`.
 LIMIT_NAMES = ("motor_torque_limit", "speed_reference_rate", "speed_reference_range", "flow_range",
@@ -133,7 +134,8 @@ class Command:
         Torque [N m] added to the output of the drive's speed loop (with the speed reference, or the
         set point when the controller does not drive the reference).
     status : str
-        ``"ok"``, ``"fallback"`` (the controller used its fallback for this step) or ``"error"``.
+        ``"ok"``, ``"fallback"`` (the controller used its fallback for this step), ``"startup"`` (its designed
+        start-up law, e.g. the NMPC's Z-Torque start until the first slip is over) or ``"error"``.
     solve_time : float or None
         The controller's own solver time [s], if it measures one (the runner measures wall time).
     info : dict
@@ -895,7 +897,7 @@ class LoopRun:
                 cmd = self.controller.step(t, measurement, estimate)
                 if not isinstance(cmd, Command):
                     raise TypeError(f"step() returned {type(cmd).__name__}, not a Command")
-                code = 1 if cmd.status == "fallback" else (2 if cmd.status == "error" else 0)
+                code = _COMMAND_CODES.get(cmd.status, 0)
             except Exception as err:  # a controller fault never loses the run: hold the last command
                 self.controller_errors += 1
                 self.first_error = self.first_error or f"t = {t:.6g} s: {type(err).__name__}: {err}"

@@ -92,7 +92,9 @@ METRIC_UNITS: dict[str, str] = {
     "bit_speed_error": "-", "peak_surface_torque": "N m", "peak_motor_torque": "N m",
     "peak_surface_torque_run": "N m", "peak_motor_torque_run": "N m", "mean_flow_lps": "L/s", "pump_energy_J": "J",
     "top_drive_energy_J": "J", "controller_time_median_ms": "ms", "controller_time_max_ms": "ms",
-    "fallback_steps": "", "controller_errors": "", "estimator_bit_speed_rms_error": "rad/s",
+    "fallback_steps": "", "controller_errors": "", "startup_steps": "", "startup_end_s": "s",
+    "wall_contact_time_run_s": "s", "max_radial_displacement_run": "m", "peak_bit_speed_run": "rad/s",
+    "estimator_bit_speed_rms_error": "rad/s",
     "flow_clipped_by_rating": "", "motor_torque_limited_samples": "", "motor_torque_rate_limited_samples": "",
     "circulation_energy_J": "J", "oscillator_energy_J": "J", "min_flow_lps": "L/s", "flow_refused_samples": "",
     "time_to_quench_s": "s", "backspin_time_s": "s", "peak_surface_torque_to_make_up": "-", "surface_rpm_swing": "rpm",
@@ -669,6 +671,10 @@ def closed_loop_metrics(result, window_start: float | None = None, stick_thresho
     ``peak_surface_torque``, ``peak_motor_torque``
         Largest |true surface torque| and |applied motor torque| over the window [N m];
         ``peak_surface_torque_run`` / ``peak_motor_torque_run`` over the whole run.
+    ``wall_contact_time_run_s``, ``max_radial_displacement_run``, ``peak_bit_speed_run``
+        Over the whole run, start included: the time [s] with a wall force above the contact threshold, the
+        largest radial displacement [m] (``None`` without lateral states) and the largest bit speed [rad/s]
+        (the first slip's peak from rest).  Not part of the verdict, which judges the KPI window.
     ``mean_flow_lps``
         Mean applied flow over the window [L/s] (not SI: named so).
     ``pump_energy_J``
@@ -688,6 +694,9 @@ def closed_loop_metrics(result, window_start: float | None = None, stick_thresho
         Wall time per controller step over the whole run [ms].
     ``fallback_steps``, ``controller_errors``
         Controller steps that fell back / raised, over the whole run.
+    ``startup_steps``, ``startup_end_s``
+        Controller steps of its designed start-up law (status 3, e.g. the NMPC's Z-Torque start) and the time [s]
+        it handed over (``None`` without one).
     ``estimator_bit_speed_rms_error``
         RMS of (estimated - true) bit speed over the window [rad/s]; ``None`` without an estimator.
     ``flow_clipped_by_rating``, ``motor_torque_limited_samples``, ``motor_torque_rate_limited_samples``
@@ -721,6 +730,16 @@ def closed_loop_metrics(result, window_start: float | None = None, stick_thresho
     out["peak_motor_torque"] = float(motor[mask].max())
     out["peak_surface_torque_run"] = float(surface.max())
     out["peak_motor_torque_run"] = float(motor.max())
+    # The wall over the whole run, not only the KPI window: a start that rolled and left the wall is free at
+    # the end, but the BHA was on the wall (the damage the verdict's window does not see)
+    if m.max_radial_displacement is not None and plant.has("contact_force"):
+        force = np.asarray(plant["contact_force"], float)
+        out["wall_contact_time_run_s"] = float(np.count_nonzero(force > m.contact_force_threshold) * ts)
+        out["max_radial_displacement_run"] = float(np.max(np.asarray(plant["radial_displacement"], float)))
+        out["peak_bit_speed_run"] = float(np.max(np.asarray(plant["bit_speed"], float)))
+    else:
+        out["wall_contact_time_run_s"] = out["max_radial_displacement_run"] = None
+        out["peak_bit_speed_run"] = float(np.max(np.asarray(plant["bit_speed"], float)))
     flow = result["applied.flow"]
     out["mean_flow_lps"] = float(np.mean(flow[mask]) * 1e3)
     # The applied inputs are held over [t_k, t_k+1): a left Riemann sum integrates them exactly.
@@ -743,11 +762,19 @@ def closed_loop_metrics(result, window_start: float | None = None, stick_thresho
     torque = result["applied.motor_torque"]
     idx = np.flatnonzero(inner)
     out["top_drive_energy_J"] = float(np.sum(torque[idx] * 0.5 * (w_td[idx] + w_td[idx + 1])) * ts)
-    times = result.controller_time[np.isfinite(result.controller_time)]
+    # a designed start-up law (status 3) costs nothing: the solver's time is judged on the steps it ran
+    times = result.controller_time[np.isfinite(result.controller_time) & (result.controller_status != 3)]
     out["controller_time_median_ms"] = float(np.median(times) * 1e3) if times.size else None
     out["controller_time_max_ms"] = float(np.max(times) * 1e3) if times.size else None
     out["fallback_steps"] = int(np.sum(result.controller_status == 1))
     out["controller_errors"] = int(np.sum(result.controller_status == 2))
+    startup = np.flatnonzero(result.controller_status == 3)
+    out["startup_steps"] = int(startup.size)
+    # [s] when the start-up law handed over: the first controller step after its last one (status -1: no step)
+    after = np.flatnonzero(result.controller_status[int(startup[-1]) + 1:] >= 0) if startup.size else None
+    out["startup_end_s"] = (None if not startup.size else
+                            float(result.time[int(startup[-1]) + 1 + int(after[0])]) if after.size else
+                            float(result.time[-1]))
     if "bit_speed" in result.estimate_names:
         err = result["estimate.bit_speed"][mask] - np.asarray(plant["bit_speed"], float)[mask]
         out["estimator_bit_speed_rms_error"] = float(np.sqrt(np.nanmean(err ** 2)))
