@@ -35,9 +35,17 @@ __all__ = ["SweepCase", "SweepReport", "run_sweep", "load_results", "case_key", 
            "check_sweep_options"]
 
 
+#: Hashed into every case key: raised whenever a built-in strategy's behaviour changes, so that a cached outcome of
+#: the old code (a window, a benchmark or envelope case) is never read back as the new code's.
+#: 2: the NMPC's Z-Torque start (controllers.mpc.NMPCSettings.startup); 3: the start abandoned on a string that holds
+#: more than the design's break-out torque (NMPCSettings.startup_abort_margin).
+STRATEGY_REVISION = 3
+
+
 def case_key(*parts: Any) -> str:
-    """A file-safe key for a case from its labels (readable prefix + short hash of everything)."""
-    text = json.dumps(jsonable(list(parts), fallback=repr), sort_keys=True)
+    """A file-safe key for a case from its labels (readable prefix + short hash of everything and
+    :data:`STRATEGY_REVISION`)."""
+    text = json.dumps(jsonable([*parts, f"revision {STRATEGY_REVISION}"], fallback=repr), sort_keys=True)
     digest = hashlib.sha1(text.encode()).hexdigest()[:10]
     readable = "_".join(str(p) for p in parts if isinstance(p, (str, int, float)))
     readable = "".join(c if c.isalnum() or c in "-_." else "-" for c in readable)[:80]

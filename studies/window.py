@@ -13,9 +13,10 @@ Per speed of the grid (default 60-150 rpm in 10 rpm steps):
 The simulation decides (the lateral outcome is set by the start-up transient, not by a steady orbit); the
 analysis explains, and where the two disagree the report says so.  ``safe_rpm`` are the intervals of
 consecutive speeds whose simulation ends free.  Each simulated speed is one case of the sweep engine, its
-result a file keyed by the plant, the rig, the WOB, the speed and the strategy (``out/window/cases``): a
-window asked for again -- by this command, by ``closed-loop --rpm-window``, by the envelope -- is read back,
-not run again.
+result a file keyed by the plant, the rig, the WOB, the speed, the strategy and :data:`studies.sweep.STRATEGY_REVISION`
+(``out/window/cases``): a window asked for again -- by this command, by ``closed-loop --rpm-window``, by the
+envelope -- is read back, not run again.  The revision is raised whenever a built-in strategy's behaviour
+changes, so that a cache of the old code is never read back as the new one's outcome.
 """
 
 from __future__ import annotations
