@@ -275,6 +275,18 @@ class SpeedAdvisor(Controller):
                     return min(b, hi) if b < self._window.rpm[-1] else hi
         return hi
 
+    def held_reason(self, rpm: float) -> str:
+        """Why the set point ``rpm`` [rpm] held at the end of a run: the last move's reason, or -- while the advisor
+        follows the driller's target, which moves (a ramp from rest, a sequence) -- the reason at ``rpm`` itself:
+        the log's entry names the target at the time following began (90 rpm at t = 0 of a ramp into a 90-150
+        band), not the speed held."""
+        if not self.log:
+            return "the driller's target"
+        if not self._following or not math.isfinite(rpm):
+            return self.log[-1][2]
+        lo, hi = self.band
+        return choose_setpoint(self._window, min(max(rpm, lo), hi), self.band)[1]
+
     def band_around(self, rpm: float) -> tuple[float, float]:
         """The safe interval holding ``rpm``, clipped to the band [rad/s] (the band itself if none holds it)."""
         lo, hi = self.band

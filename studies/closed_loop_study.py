@@ -313,7 +313,7 @@ def run_case(case: ClosedLoopCase, loop: ClosedLoop | None = None, progress: boo
         bar.close()
     setpoint = None if advisor is None else advisor.setpoint_trace(result.time)
     summary = closed_loop_metrics(result, setpoint=setpoint)
-    summary.update(_speed_choice(case, advisor))
+    summary.update(_speed_choice(case, advisor, summary.get("speed_setpoint_rpm")))
     slow = slow_view(result, case)
     if slow is not None:
         # Pulse-resolved plant: the stick-slip of the slow motion (bit speed averaged over one oscillator
@@ -507,15 +507,17 @@ def _speed_advisor(case: ClosedLoopCase, controller, design: PlantParameters, wi
                         settle_time=None if on_move is None else SETTLE_TIME)
 
 
-def _speed_choice(case: ClosedLoopCase, advisor) -> dict:
-    """The JSON keys of the speed choice: the reason of the set point, its log and the safe intervals."""
+def _speed_choice(case: ClosedLoopCase, advisor, held_rpm: float | None = None) -> dict:
+    """The JSON keys of the speed choice: the reason of the set point held (``held_rpm`` [rpm], over the KPI
+    window), its log and the safe intervals."""
     if advisor is None:
         why = "the driller's target"
         if case.rpm_window is not None:
             why += f" ({case.controller} does not choose its speed; the NMPC and the '+window' baselines do)"
         return {"speed_setpoint_reason": why}
     windowed = advisor.band[0] < advisor.band[1]     # a speed window was computed
-    reason = advisor.log[-1][2] if windowed or len(advisor.log) > 1 else "the driller's target (no speed window)"
+    reason = (advisor.held_reason(math.nan if held_rpm is None else float(held_rpm)) if windowed or len(advisor.log) > 1
+              else "the driller's target (no speed window)")
     out = {"speed_setpoint_reason": reason,
            "speed_setpoint_log": [{"t": t, "rpm": r, "reason": why} for t, r, why in advisor.log]}
     if windowed:

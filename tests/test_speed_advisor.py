@@ -159,6 +159,29 @@ def test_advisor_follows_a_moving_target_while_it_is_free():
     assert len(adv.log) == 2                   # follow from t = 0, hold 110 rpm from 55.5 s: no log per sample
 
 
+def test_held_reason_names_the_speed_held_not_where_following_began():
+    """Following a ramp from rest into a 90-150 rpm band whose every speed is free: following began at t = 0 with the
+    target clipped to 90 rpm (the log's entry); the reason for the 120 rpm held at the end names 120 rpm."""
+    from dataclasses import dataclass as dc
+
+    @dc(frozen=True)
+    class Ctx:
+        speed_setpoint: object
+
+    free = SpeedWindow(220e3, GRID, (True,) * len(GRID), ("ends free",) * len(GRID), "nmpc")
+    adv = SpeedAdvisor(Recorder(), free, (90.0, 150.0))
+    adv.reset(Ctx(lambda t: min(2.0 * t, 120.0) * RPM))
+    for t in np.arange(0.0, 70.0, 0.5):
+        adv.step(float(t), meas(float(t)))
+    assert adv.log[-1][2].startswith("set point 90 rpm")
+    assert adv.held_reason(120.0) == "set point 120 rpm: the target; at 120 rpm the coupled model ends free"
+    # a speed chosen instead of the target keeps its move's reason
+    held = SpeedAdvisor(Recorder(), window(), (90.0, 150.0))
+    held.reset(context(120.0))
+    assert held.held_reason(110.0) == held.log[-1][2]
+    assert held.held_reason(110.0).startswith("set point 110 rpm: at 120 rpm")
+
+
 @dataclass(frozen=True)
 class RigContext:
     """A context with the rig: the advisor ramps a speed it chooses at the drive's reference rate limit."""
