@@ -50,6 +50,7 @@ from toolbox.design_model import DesignModel, design_model
 from toolbox.rig import DiscretePI, rate_limit
 
 from .base import Command, ControlContext, Controller, Estimate, Measurement
+from .baselines import ztorque_controller
 from .prediction import (DISTURBANCE_ESTIMATE, FRICTION_SCALE_ESTIMATE, PredictionModel, PressureTable, TableGrid,
                          BufferedFunction, build_prediction_model, compiled, compiler_available)
 from .speed_control import softspeed_tuning
@@ -73,6 +74,10 @@ QP_SOLVERS = ("qrqp", "osqp", "hpipm")
 CLOCKS = {"cpu": time.process_time, "wall": time.perf_counter}
 #: IPOPT's return status when it stopped at its time limit, per clock.
 _IPOPT_TIME_OUT = {"cpu": "Maximum_CpuTime_Exceeded", "wall": "Maximum_WallTime_Exceeded"}
+
+
+#: The NMPC's start-up laws (NMPCSettings.startup).
+STARTUP_LAWS = ("ztorque", "none")
 
 
 @dataclass(frozen=True)
@@ -142,6 +147,30 @@ class NMPCSettings:
         The driller's window of the speed reference [rad/s] (default 30-200 rpm).
     bit_speed_floor : float
         Soft lower bound of the bit speed [rad/s] (default 1 rad/s, ten times the stick threshold).
+    startup : {"ztorque", "none"}
+        The law that drives the reference from rest until the first slip after break-out is over
+        (docs/whirl.md, "The NMPC's start").  ``ztorque`` (default): the Z-Torque-like law of the pendulum
+        (:func:`controllers.baselines.ztorque_controller`, surface torque only), until the first slip is over: on
+        a consistent estimate, the estimated bit speed has passed half the set point and then come back down
+        through the set point or stayed within 10 % of it for ``startup_settle``.  The break-out is where the
+        EKF lags (0.5 s at 220 kN / 80 rpm) and goes inconsistent; the NMPC's own start there let the first slip
+        peak at 22 rad/s, 90 % of the BHA's lateral critical speed (25 rad/s), and threw it onto the wall at
+        80-150 rpm; the Z-Torque start winds the string slowly and absorbs the slip (peak 18-19 rad/s at
+        120 rpm, off the wall).  ``none``: the NMPC from the first step.
+    startup_settle : float
+        [s], default 2: how long the estimated bit speed stays within 10 % of the set point before the hand-over.
+    startup_abort_margin : float or None
+        [-], default 0.03: the start-up is abandoned (the NMPC takes over at once) when the string holds more
+        torque than the design basis can before break-out: the spring torque read at the surface (the surface
+        torque less the design damping times the top-drive speed; the bit is stuck) above ``1 + margin``
+        times the design's break-out torque (``W b0`` times the rock law's peak) for 0.5 s.  A harder rock or
+        a heavier WOB than designed releases more twist at break-out, the first slip passes the wall speed
+        whatever the wind-up (measured: b0 x1.23, 250-300 kN against a 220 kN design), and the slow start
+        then only postpones the roll past the telemetry's next word.  ``None``: never abandoned.
+    startup_timeout : float
+        [s], default 60: the NMPC takes over at this time whatever the bit does.  The Z-Torque law winds the
+        string at about 1/8 of the set point (the top drive ``w_set / (1 + k tau / Z)`` while the torque ramps):
+        the pendulum breaks out after ~21 s at 150 rpm and ~52 s at 60 rpm at 220 kN.
     min_flow : float or None
         Smallest admissible flow [m^3/s] (hole cleaning); ``None``: the pump's ``minimum_flow``.
     tracking_weight : float
@@ -193,6 +222,10 @@ class NMPCSettings:
     string_friction: bool = False
     speed_window: tuple[float, float] = (30.0 * RPM, 200.0 * RPM)
     bit_speed_floor: float = 1.0
+    startup: str = "ztorque"
+    startup_settle: float = 2.0
+    startup_timeout: float = 60.0
+    startup_abort_margin: float | None = 0.03
     min_flow: float | None = None
     tracking_weight: float = 1.0
     stick_slip_weight: float = 0.5
@@ -225,6 +258,15 @@ class NMPCSettings:
             v = getattr(self, name)
             if not (math.isfinite(v) and v >= 0):
                 raise ValueError(f"{name} = {v!r}: must be finite and >= 0")
+        if self.startup not in STARTUP_LAWS:
+            raise ValueError(f"startup = {self.startup!r}: must be one of {', '.join(STARTUP_LAWS)}")
+        for name in ("startup_settle", "startup_timeout"):
+            v = getattr(self, name)
+            if not (math.isfinite(v) and v >= 0):
+                raise ValueError(f"{name} = {v!r} s: must be finite and >= 0")
+        m = self.startup_abort_margin
+        if m is not None and not (math.isfinite(m) and m >= 0):
+            raise ValueError(f"startup_abort_margin = {m!r}: must be finite and >= 0, or None")
         if not (isinstance(self.max_iter, int) and self.max_iter >= 1):
             raise ValueError(f"max_iter = {self.max_iter!r}: must be an integer >= 1")
         if self.substeps is not None and not (isinstance(self.substeps, int) and self.substeps >= 1):
@@ -507,8 +549,7 @@ class RTIStep:
     (``_OCP.g_shoot``), and ``sqpmethod``'s ``nlp_jac_fg`` -- the whole Jacobian differentiated through the
     unrolled RK4 steps, 383 k instructions in the virtual machine -- is not called (3.8x less time, measured by
     ``stickslip bench mpc``).  Without a compiler it is ``nlp_jac_fg``.  ``H`` is ``sqpmethod``'s own Gauss-Newton
-    Hessian (``nlp_hess_l``).
-    not called.  ``tests/test_mpc.py`` checks that the step equals ``sqpmethod``'s to rounding along a closed loop.
+    Hessian (``nlp_hess_l``).  ``tests/test_mpc.py`` checks that the step equals ``sqpmethod``'s to rounding along a closed loop.
     """
 
     def __init__(self, ocp: "_OCP", solver: ca.Function, qpsol: str, qp_opts: dict):
@@ -675,6 +716,17 @@ class NMPCController(Controller):
         self.kp = context.params["speed_loop_gain"]
         self.limit = context.params["motor_torque_limit"]
         self.fallback = SoftSpeedFallback(context, d, s.speed_window)
+        self._startup = None
+        if s.startup == "ztorque":
+            self._startup = ztorque_controller(context.params)
+            self._startup.reset(context)
+        self._broke_out, self._above, self._settled_since = False, False, None
+        # the design basis' break-out torque [N m] and string damping [N m s/rad] (the start's abort test)
+        self._breakout_torque = context.params.max_bit_torque_per_wob() * context.params["wob"]
+        self._design_damping = self.design_model.params["torsional_damping"]
+        self._over_since: float | None = None
+        self.startup_reason: str | None = None
+        self.startup_end: float | None = None
         # mirrors of the rig's actuators: the applied reference now, and the targets in flight (None: set point)
         self._ref_now: float | None = None
         self._t_last = 0.0
@@ -721,6 +773,10 @@ class NMPCController(Controller):
         self._wall_time = math.nan
         cmd_ref = cmd_flow = None
         z0 = None
+        if self._startup is not None:
+            ref = self._startup.step(t, measurement, estimate).speed_reference
+            if not (self._startup_abandoned(t, measurement) or self._startup_over(t, estimate, setpoint)):
+                return self._startup_command(t, ref, measurement, setpoint)
         if estimate is None:
             reason = "no estimate"
         elif not estimate.consistent:
@@ -781,6 +837,71 @@ class NMPCController(Controller):
         return Command(speed_reference=cmd_ref, flow=cmd_flow, status=status,
                        solve_time=None if math.isnan(solve_time) else solve_time,
                        info={"solver_status": status_text, "iterations": iterations, "reason": reason})
+
+    def _startup_abandoned(self, t: float, measurement: Measurement) -> bool:
+        """Whether the string holds more than the design's break-out torque before break-out
+        (``NMPCSettings.startup_abort_margin``); ends the start-up for good when it does."""
+        margin = self.settings.startup_abort_margin
+        if margin is None or self._broke_out:
+            return False
+        spring = measurement.surface_torque - self._design_damping * measurement.top_drive_speed
+        if not spring > (1.0 + margin) * self._breakout_torque:
+            self._over_since = None
+            return False
+        self._over_since = t if self._over_since is None else self._over_since
+        if t - self._over_since < 0.5 - 1e-9:
+            return False
+        self._startup, self.startup_end = None, t
+        self.startup_reason = (f"abandoned: the string holds {spring / 1e3:.1f} kN m before break-out, above the "
+                               f"design's {self._breakout_torque / 1e3:.1f} kN m")
+        logger.info("%s: t = %.2f s: start-up %s; the NMPC takes over", self.name, t, self.startup_reason)
+        return True
+
+    def _startup_over(self, t: float, estimate: Estimate | None, setpoint: float) -> bool:
+        """Whether the first slip is over (``NMPCSettings.startup``); ends the start-up for good when it is.
+
+        Over, on a consistent estimate, once the estimated bit speed has passed half the set point (the break-out)
+        and then either come back down through the set point (the slip's peak is behind) or stayed within 10 % of
+        it for ``startup_settle``; or at ``startup_timeout`` whatever the bit does.
+        """
+        s = self.settings
+        timed_out = t >= s.startup_timeout - 1e-9
+        if not timed_out:
+            if estimate is None or not estimate.consistent:
+                self._settled_since = None
+                return False
+            w = estimate["bit_speed"]
+            self._broke_out = self._broke_out or w > 0.5 * setpoint
+            self._above = self._broke_out and (self._above or w > setpoint)
+            if not self._broke_out:
+                return False
+            if abs(w - setpoint) > 0.1 * setpoint:
+                self._settled_since = None
+            elif self._settled_since is None:
+                self._settled_since = t
+            settled = self._settled_since is not None and t - self._settled_since >= s.startup_settle - 1e-9
+            if not (settled or (self._above and w < setpoint)):
+                return False
+        self._startup, self.startup_end = None, t
+        self.startup_reason = "time-out" if timed_out else "first slip over"
+        logger.info("%s: t = %.2f s: start-up over (%s), the NMPC takes over", self.name, t, self.startup_reason)
+        return True
+
+    def _startup_command(self, t: float, ref: float, measurement: Measurement, setpoint: float) -> Command:
+        """The start-up law's reference (below the window's top), the flow held; the mirrors and the fallback's
+        integral kept current so the hand-over is bumpless."""
+        hi = self.settings.speed_window[1]
+        ref = float(min(max(ref, 0.0), hi, self.fallback.max_reference))
+        cmd_flow = None
+        if self.drive_flow:
+            cmd_flow = self._last_flow_target if self._last_flow_target is not None else min(
+                max(measurement.flow, self.q_min), self.q_max)
+        self.fallback.track(setpoint, measurement)
+        self._in_flight.append((ref, cmd_flow))
+        self._last_flow_target = cmd_flow
+        self.log.append(StepRecord(t, "startup", "not run", math.nan, -1, "", self.settings.budget_clock, math.nan))
+        return Command(speed_reference=ref, flow=cmd_flow, status="startup", solve_time=None,
+                       info={"solver_status": "not run", "iterations": -1, "reason": "start-up"})
 
     def why(self, actuator: str, asked: float, applied: float) -> str | None:
         """Why the plan moved ``actuator`` from the driller's ``asked`` to ``applied`` (SI), in one line.
@@ -1067,6 +1188,8 @@ class NMPCController(Controller):
         times = np.array([r.solve_time for r in self.log if math.isfinite(r.solve_time)])
         return {"controller": self.name, "solver": self.settings.solver, "steps": len(self.log),
                 "fallbacks": self.fallbacks, "fallback_reasons": dict(self.fallback_reasons),
+                "startup": self.settings.startup, "startup_end": getattr(self, "startup_end", None),
+                "startup_reason": getattr(self, "startup_reason", None),
                 "solve_time_median": float(np.median(times)) if times.size else None,
                 "solve_time_max": float(np.max(times)) if times.size else None,
                 "iterations_median": float(np.median([r.iterations for r in self.log if r.iterations >= 0]))

@@ -214,7 +214,7 @@ def test_the_nmpc_holds_the_estimated_disturbance_over_its_horizon(params):
     spread = {}
     for names, values in ((("top_drive_speed", "twist", "bit_speed", ROCK_FACTOR, DISTURBANCE), [w, tw, w, 1.0, d]),
                           (("top_drive_speed", "twist", "bit_speed", ROCK_FACTOR), [w, tw, w, 1.0])):
-        c = NMPCController(NMPCSettings(solver="rti"))
+        c = NMPCController(NMPCSettings(solver="rti", startup="none"))
         c.reset(loop.context(controller_every=10))
         c.step(0.0, meas, Estimate(0.0, names, np.array(values), np.eye(len(names)), 3))
         assert c._disturbance == (d if DISTURBANCE in names else 0.0)

@@ -45,7 +45,7 @@ def test_nmpc_with_a_solver_that_fails_one_step_in_ten(loop, caplog):
     """Every tenth solve raises (injected): the run completes on the SoftSpeed-like fallback for those steps,
     every fallback is counted (10 % of the steps, no more) and logged, and the severe start-up still ends
     free of stick-slip."""
-    controller = NMPCController(NMPCSettings(solver="rti"), drive_flow=False)
+    controller = NMPCController(NMPCSettings(solver="rti", startup="none"), drive_flow=False)
     real_reset = controller.reset
     calls = {"n": 0}
 
@@ -76,12 +76,12 @@ def test_a_sensor_fault_sends_the_nmpc_to_its_fallback_until_the_estimate_recove
     steady drilling: docs/estimation.md), so there is no slip to fault."""
     loop = ClosedLoop(TORSION, seed001(), rig=RigParameters().replace(speed_reference_rate_limit=1e6,
                                                                       torque_rate_limit=1e12))
-    base = loop.run(NMPCController(NMPCSettings(solver="rti"), drive_flow=False), 12.0, estimator=TRUTH,
+    base = loop.run(NMPCController(NMPCSettings(solver="rti", startup="none"), drive_flow=False), 12.0, estimator=TRUTH,
                     controller_every=10)
     t = base.time
     rate = np.abs(np.gradient(base["surface_torque"], t))
     t0 = float(t[np.argmax(np.where(t > 3.0, rate, 0))]) - 0.1     # where the torque moves fastest
-    controller = NMPCController(NMPCSettings(solver="rti"), drive_flow=False)
+    controller = NMPCController(NMPCSettings(solver="rti", startup="none"), drive_flow=False)
     r = loop.run(controller, 60.0, estimator=EKF(), controller_every=10,
                  faults=[SensorFault("surface_torque", t0, t0 + 3.0, "hold")])
     inconsistent = ~r.estimate_consistent

@@ -23,7 +23,9 @@ PARAMS = seed001()                      # the severe case: 220 kN at 12.57 rad/s
 TARGET = PARAMS["surface_speed"]
 LIMIT = PARAMS["motor_torque_limit"]
 WINDOW = (30 * RPM, 200 * RPM)
-RTI = NMPCSettings(solver="rti")
+#: The NMPC from the first step: these tests check its solver and its contract; its Z-Torque start (the default,
+#: NMPCSettings.startup) is tested in tests/test_nmpc_startup.py.
+RTI = NMPCSettings(solver="rti", startup="none")
 
 
 @pytest.fixture(scope="module")
@@ -78,7 +80,7 @@ def test_ipopt_removes_an_established_stick_slip_cycle(torsion):
     stiff = torsion.run(stiff_pi_controller(PARAMS), 40.0, estimator=TRUTH)
     x0 = stiff.plant.states[-1]
     assert compute_metrics(stiff.plant, window_start=20.0).ssi > 0.8       # in the limit cycle
-    controller = NMPCController(NMPCSettings(solver="ipopt"))
+    controller = NMPCController(NMPCSettings(solver="ipopt", startup="none"))
     result = torsion.run(controller, 30.0, estimator=TRUTH, controller_every=10, x0=x0)
     m = compute_metrics(result.plant, window_start=15.0)
     assert m.ssi < 0.05 and abs(m.mean_bit_speed / TARGET - 1) < 0.03
@@ -195,7 +197,7 @@ def test_fatrop_and_sqp_agree_with_ipopt_on_one_plan(torsion):
                        motor_torque=tw * PARAMS["torsional_stiffness"], flow=0.0, standpipe_pressure=0.0)
     plans = {}
     for solver in ("ipopt", "fatrop", "sqp"):
-        c = NMPCController(NMPCSettings(solver=solver, time_budget=10.0))
+        c = NMPCController(NMPCSettings(solver=solver, time_budget=10.0, startup="none"))
         c.reset(ctx)
         cmd = c.step(0.0, meas, est)
         assert cmd.status == "ok", (solver, cmd.info)
