@@ -242,3 +242,25 @@ def test_whirl_spectrogram_backward_negative():
     assert tt2[0] > 10.0
     with pytest.raises(ValueError, match="nperseg"):
         whirl_spectrogram(r, nperseg=4096, t_start=18.0)
+
+
+def test_controller_kpis_count_statuses_and_find_the_start_up_hand_over():
+    """Constructed status logs (toolbox.closed_loop.STATUS_CODES): the start-up law's steps (3) are counted and
+    kept out of the solve times; the hand-over is the first controller step after the last of them, skipping
+    the samples where no step ran (-1); a law still running at the end hands over at the run's end."""
+    from types import SimpleNamespace
+
+    from toolbox.metrics import _controller_kpis
+    t = np.arange(10) * 0.1
+    status = np.array([3, -1, 3, 3, -1, -1, 0, 1, 2, 0])
+    solve = np.where(status == 3, 5.0, np.where(status >= 0, 1e-3, np.nan))   # start-up steps are "slow"
+    k = _controller_kpis(SimpleNamespace(time=t, controller_status=status, controller_time=solve))
+    assert k["startup_steps"] == 3 and k["startup_end_s"] == pytest.approx(0.6)
+    assert k["fallback_steps"] == 1 and k["controller_errors"] == 1
+    assert k["controller_time_max_ms"] == pytest.approx(1.0)     # no start-up step in the solve times
+    running = np.array([0, 3, 3, -1])
+    k = _controller_kpis(SimpleNamespace(time=t[:4], controller_status=running, controller_time=np.full(4, 1e-3)))
+    assert k["startup_end_s"] == pytest.approx(0.3) and k["startup_steps"] == 2
+    k = _controller_kpis(SimpleNamespace(time=t[:3], controller_status=np.zeros(3, int),
+                                         controller_time=np.full(3, 2e-3)))
+    assert k["startup_steps"] == 0 and k["startup_end_s"] is None and k["controller_time_median_ms"] == pytest.approx(2.0)

@@ -730,16 +730,7 @@ def closed_loop_metrics(result, window_start: float | None = None, stick_thresho
     out["peak_motor_torque"] = float(motor[mask].max())
     out["peak_surface_torque_run"] = float(surface.max())
     out["peak_motor_torque_run"] = float(motor.max())
-    # The wall over the whole run, not only the KPI window: a start that rolled and left the wall is free at
-    # the end, but the BHA was on the wall (the damage the verdict's window does not see)
-    if m.max_radial_displacement is not None and plant.has("contact_force"):
-        force = np.asarray(plant["contact_force"], float)
-        out["wall_contact_time_run_s"] = float(np.count_nonzero(force > m.contact_force_threshold) * ts)
-        out["max_radial_displacement_run"] = float(np.max(np.asarray(plant["radial_displacement"], float)))
-        out["peak_bit_speed_run"] = float(np.max(np.asarray(plant["bit_speed"], float)))
-    else:
-        out["wall_contact_time_run_s"] = out["max_radial_displacement_run"] = None
-        out["peak_bit_speed_run"] = float(np.max(np.asarray(plant["bit_speed"], float)))
+    out.update(_whole_run_kpis(plant, m, ts))
     flow = result["applied.flow"]
     out["mean_flow_lps"] = float(np.mean(flow[mask]) * 1e3)
     # The applied inputs are held over [t_k, t_k+1): a left Riemann sum integrates them exactly.
@@ -762,19 +753,7 @@ def closed_loop_metrics(result, window_start: float | None = None, stick_thresho
     torque = result["applied.motor_torque"]
     idx = np.flatnonzero(inner)
     out["top_drive_energy_J"] = float(np.sum(torque[idx] * 0.5 * (w_td[idx] + w_td[idx + 1])) * ts)
-    # a designed start-up law (status 3) costs nothing: the solver's time is judged on the steps it ran
-    times = result.controller_time[np.isfinite(result.controller_time) & (result.controller_status != 3)]
-    out["controller_time_median_ms"] = float(np.median(times) * 1e3) if times.size else None
-    out["controller_time_max_ms"] = float(np.max(times) * 1e3) if times.size else None
-    out["fallback_steps"] = int(np.sum(result.controller_status == 1))
-    out["controller_errors"] = int(np.sum(result.controller_status == 2))
-    startup = np.flatnonzero(result.controller_status == 3)
-    out["startup_steps"] = int(startup.size)
-    # [s] when the start-up law handed over: the first controller step after its last one (status -1: no step)
-    after = np.flatnonzero(result.controller_status[int(startup[-1]) + 1:] >= 0) if startup.size else None
-    out["startup_end_s"] = (None if not startup.size else
-                            float(result.time[int(startup[-1]) + 1 + int(after[0])]) if after.size else
-                            float(result.time[-1]))
+    out.update(_controller_kpis(result))
     if "bit_speed" in result.estimate_names:
         err = result["estimate.bit_speed"][mask] - np.asarray(plant["bit_speed"], float)[mask]
         out["estimator_bit_speed_rms_error"] = float(np.sqrt(np.nanmean(err ** 2)))
@@ -789,6 +768,37 @@ def closed_loop_metrics(result, window_start: float | None = None, stick_thresho
     free, failing, reasons = verdict(out, target, result.status)
     out.update(free=free, verdict=failing, verdict_reasons=reasons)
     return out
+
+
+def _whole_run_kpis(plant, m: Metrics, ts: float) -> dict:
+    """The wall and the bit's peak over the whole run, start included (``closed_loop_metrics``' ``*_run`` keys): a
+    start that rolled and left the wall is free at the end, but the BHA was on the wall -- the damage the
+    verdict's window does not see."""
+    out = {"peak_bit_speed_run": float(np.max(np.asarray(plant["bit_speed"], float)))}
+    if m.max_radial_displacement is None or not plant.has("contact_force"):
+        return {**out, "wall_contact_time_run_s": None, "max_radial_displacement_run": None}
+    force = np.asarray(plant["contact_force"], float)
+    out["wall_contact_time_run_s"] = float(np.count_nonzero(force > m.contact_force_threshold) * ts)
+    out["max_radial_displacement_run"] = float(np.max(np.asarray(plant["radial_displacement"], float)))
+    return out
+
+
+def _controller_kpis(result) -> dict:
+    """Solve times, fallbacks, errors and the designed start-up law's steps over the whole run
+    (``closed_loop_metrics``' controller keys; status codes of :data:`toolbox.closed_loop.STATUS_CODES`)."""
+    status = result.controller_status
+    # a designed start-up law (status 3) costs nothing: the solver's time is judged on the steps it ran
+    times = result.controller_time[np.isfinite(result.controller_time) & (status != 3)]
+    startup = np.flatnonzero(status == 3)
+    end = None
+    if startup.size:
+        # [s] when the start-up law handed over: the first controller step after its last one (-1: no step)
+        after = np.flatnonzero(status[int(startup[-1]) + 1:] >= 0)
+        end = float(result.time[int(startup[-1]) + 1 + int(after[0])]) if after.size else float(result.time[-1])
+    return {"controller_time_median_ms": float(np.median(times) * 1e3) if times.size else None,
+            "controller_time_max_ms": float(np.max(times) * 1e3) if times.size else None,
+            "fallback_steps": int(np.sum(status == 1)), "controller_errors": int(np.sum(status == 2)),
+            "startup_steps": int(startup.size), "startup_end_s": end}
 
 
 #: A 10 s window is free of stick-slip when its SSI (half peak-to-peak over mean) is below this.
